@@ -1,0 +1,44 @@
+# Two-command quick start: `make run` and `make test` set up .venv when needed.
+PYTHON ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+REF_STAMP := $(VENV)/.installed-reference
+# Compiled XLA programs are cached across runs and test sessions (see README, "Speed").
+export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.jax_cache
+
+.PHONY: setup run test test-slow bench reference record-reference clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (set PYTHON=/path/to/python3.11)"; exit 1; }
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+run: $(STAMP)
+	$(PY) -m experiments.run
+
+test: $(STAMP)
+	$(PY) -m experiments.launch -- $(PY) -m pytest -q
+
+test-slow: $(STAMP)
+	$(PY) -m experiments.launch -- $(PY) -m pytest -q -m slow
+
+# The real pybullet benchmark, only for recording reference data and measuring peers.
+reference: $(REF_STAMP)
+
+$(REF_STAMP): $(STAMP)
+	$(PY) -m pip install -q -e '.[test,reference]'
+	touch $(REF_STAMP)
+
+record-reference: $(REF_STAMP)
+	$(PY) -m experiments.record_reference
+
+bench: $(REF_STAMP)
+	$(PY) -m experiments.bench all
+
+clean:
+	rm -rf $(VENV) .jax_cache *.egg-info

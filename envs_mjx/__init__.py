@@ -1,0 +1,1 @@
+"""MuJoCo MJX versions of three Bullet-Safety-Gym tasks (placeholder until the envs land)."""
