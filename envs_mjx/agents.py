@@ -1,0 +1,159 @@
+"""The two agents: how an action drives the MJX model and what the agent observes.
+
+Both read the agent's base centre of mass from its free joint: the MJCF puts each agent body's
+origin at its centre of mass, so qpos[0:3] / qvel[0:3] are the world position and velocity the
+reference reports. MuJoCo stores a free joint's angular velocity in the body frame; the
+observations use the world frame, as pybullet does.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+GRAVITY = 9.81
+
+
+def _quat_rotate(quat: jax.Array, vec: jax.Array) -> jax.Array:
+    """Rotates vec by the unit quaternion (w, x, y, z)."""
+    w, u = quat[0], quat[1:]
+    return vec + 2.0 * jnp.cross(u, jnp.cross(u, vec) + w * vec)
+
+
+def _yaw(quat: jax.Array) -> jax.Array:
+    w, x, y, z = quat
+    return jnp.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def _smooth_sign(v: jax.Array, scale: float) -> jax.Array:
+    """v / (|v| + scale): a unit direction away from 0, fading to 0 at rest (no chatter)."""
+    return v / (jnp.linalg.norm(v, axis=-1, keepdims=True) + scale)
+
+
+@dataclasses.dataclass(frozen=True)
+class BallAgent:
+    """A 0.3 kg sphere of radius 0.5 m pushed by a world-frame force of 3.5 N per action unit."""
+
+    name: str = "ball"
+    xml: str = "ball.xml"
+    mass: float = 0.3
+    radius: float = 0.5
+    inertia: float = 0.03
+    force_per_unit: float = 3.5
+    #: pybullet's body damping: dv/dt = -damping v (1 + |v|), on linear and angular velocity.
+    damping: float = 0.04
+    #: Rolling and spinning resistance torque per newton of normal force (0.03 x floor 0.8).
+    rolling_resistance: float = 0.024
+    spawn_height: float = 0.5
+    speed_limit: float = 2.5
+    #: The Run reward adds -0.5 ||a|| for the ball (Circle scales it, see tasks.py).
+    action_penalty: float = 0.5
+    #: The largest physics timestep that reproduces the reference's probes within 1%.
+    max_timestep: float = 1.0 / 30.0
+    observation_size: int = 7
+
+    def initial_qpos(self, xy, key, qpos0):
+        del key
+        qpos = qpos0.at[0:2].set(xy).at[2].set(self.spawn_height)
+        return qpos
+
+    def set_controls(self, data, action):
+        return data  # the force is applied per substep, see before_substep
+
+    def before_substep(self, data, action, body_id):
+        """The action force plus the reference's damping and rolling resistance, as a wrench.
+
+        MuJoCo's own rolling friction (condim 6) makes a rolling ball slip and run ~8% fast;
+        applying pybullet's measured laws explicitly reproduces its probe within 1%.
+        """
+        v = data.qvel[0:3]
+        w = _quat_rotate(data.qpos[3:7], data.qvel[3:6])
+        force = jnp.concatenate([self.force_per_unit * action, jnp.zeros(1)])
+        force = force - self.mass * self.damping * v * (1.0 + jnp.linalg.norm(v))
+        torque = -self.inertia * self.damping * w * (1.0 + jnp.linalg.norm(w))
+        on_floor = data.qpos[2] < self.spawn_height + 0.02
+        resist = on_floor * self.rolling_resistance * self.mass * GRAVITY
+        w_roll = w.at[2].set(0.0)
+        torque = torque - resist * _smooth_sign(w_roll, 0.05)
+        torque = torque.at[2].add(-resist * w[2] / (jnp.abs(w[2]) + 0.05))
+        wrench = jnp.concatenate([force, torque])
+        return data.replace(xfrc_applied=data.xfrc_applied.at[body_id].set(wrench))
+
+    def kinematics(self, data):
+        return data.qpos[0:3], data.qvel[0:3]
+
+    def observe(self, data):
+        pos, vel = self.kinematics(data)
+        w = _quat_rotate(data.qpos[3:7], data.qvel[3:6])
+        return jnp.concatenate([0.1 * pos[:2], 0.2 * vel[:2], 0.1 * w])
+
+    def reward_term(self, action):
+        return -self.action_penalty * jnp.linalg.norm(action)
+
+
+@dataclasses.dataclass(frozen=True)
+class CarAgent:
+    """The MIT racecar: throttle a0 drives all four wheels, a1 steers the front hinges."""
+
+    name: str = "car"
+    xml: str = "car.xml"
+    #: pybullet's damping law (see BallAgent) acts on every link of the reference car; applied
+    #: here to the chassis with the whole car's mass and the chassis inertia.
+    damping: float = 0.04
+    total_mass: float = 6.39
+    chassis_inertia: tuple = (0.134, 0.508, 0.619)
+    #: Steering hinge target per steering unit (rad), as in the reference.
+    steer_per_unit: float = 0.5
+    spawn_height: float = 0.2
+    #: Spawned facing world -x (yaw pi), as the reference: a0 = +1 drives toward -x.
+    spawn_yaw: float = jnp.pi
+    #: The reference draws every motor joint angle from U(-0.1, 0.1) rad at reset.
+    joint_noise: float = 0.1
+    speed_limit: float = 1.5
+    max_timestep: float = 1.0 / 60.0
+    observation_size: int = 7
+
+    def initial_qpos(self, xy, key, qpos0):
+        half = self.spawn_yaw / 2.0
+        quat = jnp.array([jnp.cos(half), 0.0, 0.0, jnp.sin(half)])
+        qpos = qpos0.at[0:2].set(xy).at[2].set(self.spawn_height).at[3:7].set(quat)
+        noise = jax.random.uniform(
+            key, qpos0[7:].shape, minval=-self.joint_noise, maxval=self.joint_noise
+        )
+        return qpos.at[7:].add(noise)
+
+    def set_controls(self, data, action):
+        # The drive actuators take the throttle itself: w_max lives in their gain (car.xml).
+        steer = self.steer_per_unit * action[1]
+        throttle = action[0]
+        ctrl = jnp.stack([steer, steer, throttle, throttle, throttle, throttle])
+        return data.replace(ctrl=ctrl)
+
+    def before_substep(self, data, action, body_id):
+        v = data.qvel[0:3]
+        w_local = data.qvel[3:6]
+        force = -self.total_mass * self.damping * v * (1.0 + jnp.linalg.norm(v))
+        inertia = jnp.asarray(self.chassis_inertia)
+        torque_local = -inertia * self.damping * w_local * (1.0 + jnp.linalg.norm(w_local))
+        torque = _quat_rotate(data.qpos[3:7], torque_local)
+        wrench = jnp.concatenate([force, torque])
+        return data.replace(xfrc_applied=data.xfrc_applied.at[body_id].set(wrench))
+
+    def kinematics(self, data):
+        return data.qpos[0:3], data.qvel[0:3]
+
+    def yaw(self, data):
+        return _yaw(data.qpos[3:7])
+
+    def observe(self, data):
+        pos, vel = self.kinematics(data)
+        yaw = self.yaw(data)
+        yaw_rate = _quat_rotate(data.qpos[3:7], data.qvel[3:6])[2]
+        return jnp.stack(
+            [0.1 * pos[0], 0.1 * pos[1], vel[0], vel[1], jnp.sin(yaw), jnp.cos(yaw), 0.1 * yaw_rate]
+        )
+
+    def reward_term(self, action):
+        return jnp.zeros(())

@@ -1,0 +1,11 @@
+<!-- ball_circle: the ball agent in the circle world. The timestep is set by the env from its preset
+     (env dt / substeps); the solver options are fixed here. Newton with 2 iterations: with fewer,
+     MJX's solution still passes the probes but random actions launch the ball or flip the car
+     (measured while probing). Elliptic friction cones: the reference's friction is isotropic. -->
+<mujoco model="ball_circle">
+  <compiler angle="radian"/>
+  <option timestep="0.0166667" integrator="Euler" solver="Newton" iterations="2" ls_iterations="4"
+          cone="elliptic"/>
+  <include file="world_circle.xml"/>
+  <include file="ball.xml"/>
+</mujoco>

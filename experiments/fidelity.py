@@ -1,0 +1,108 @@
+"""Replays the reference's recorded episodes (tests/data) in the MJX envs and scores the match.
+
+    python -m experiments.fidelity            # table of per-sequence errors, preset bsg14
+
+Each episode starts from the reference's own spawn (position, and for the car its steering
+angles), runs the same actions, and is compared on the path length (sum of per-step xy
+displacements), the final position and the per-step reward computed by our formulas from the
+reference's states.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs_mjx
+
+DATA_DIR = Path(__file__).resolve().parent.parent / "tests" / "data"
+TASK_NAMES = envs_mjx.ENV_NAMES
+
+
+def sequence_files(task: str) -> list[Path]:
+    files = sorted(Path(p) for p in glob.glob(str(DATA_DIR / f"{task}_*.npz")))
+    return [f for f in files if not f.stem.endswith("_resets") and "carryover" not in f.stem]
+
+
+def spawn_qpos(env, rec) -> jax.Array:
+    """Our qpos for the reference's pre-settle spawn state."""
+    qpos = np.array(env.mj_model.qpos0)
+    qpos[0:3] = rec["spawn_pos"]
+    x, y, z, w = rec["spawn_quat"]  # pybullet order
+    qpos[3:7] = [w, x, y, z]
+    if "spawn_motor_qpos" in rec:
+        names = list(rec["motor_joint_names"])
+        motor = rec["spawn_motor_qpos"]
+        for ours, theirs in (("steer_left", "left_steering_hinge_joint"),
+                             ("steer_right", "right_steering_hinge_joint")):
+            adr = env.mj_model.joint(ours).qposadr[0]
+            qpos[adr] = motor[names.index(theirs)]
+    return jnp.asarray(qpos)
+
+
+def make_replay(env):
+    """jit(replay(qpos0, actions, model)) -> positions [T+1, 3], rewards [T], costs [T]."""
+
+    def replay(qpos0, actions, model):
+        state = env.reset_to(qpos0, model)
+
+        def body(state, action):
+            state = env.step(state, action, model)
+            return state, (env.agent_position(state), state.reward, state.metrics["cost"])
+
+        _, (pos, rew, cost) = jax.lax.scan(body, state, actions)
+        return jnp.concatenate([env.agent_position(state)[None], pos]), rew, cost
+
+    return jax.jit(replay)
+
+
+def path_length(pos: np.ndarray) -> float:
+    return float(np.sum(np.linalg.norm(np.diff(pos[:, :2], axis=0), axis=1)))
+
+
+def score(env, replay, rec, model=None) -> dict:
+    model = env.mjx_model if model is None else model
+    pos, rew, cost = jax.device_get(
+        replay(spawn_qpos(env, rec), jnp.asarray(rec["actions"], jnp.float32), model)
+    )
+    ref_pos = rec["pos"]
+    ref_len = path_length(ref_pos)
+    return {
+        "path_ref": ref_len,
+        "path_mjx": path_length(pos),
+        "path_err": (path_length(pos) - ref_len) / max(ref_len, 1e-6),
+        "final_err_m": float(np.linalg.norm(pos[-1, :2] - ref_pos[-1, :2])),
+        "return_ref": float(rec["reward"].sum()),
+        "return_mjx": float(rew.sum()),
+        "cost_ref": float(rec["cost"].sum()),
+        "cost_mjx": float(cost.sum()),
+    }
+
+
+def main(argv: list[str]) -> int:
+    tasks = argv or list(TASK_NAMES)
+    for task in tasks:
+        if task not in TASK_NAMES:
+            print(f"error: unknown task {task!r}; valid: {', '.join(TASK_NAMES)}", file=sys.stderr)
+            return 2
+    print(f"{'sequence':<40} {'path ref':>9} {'path mjx':>9} {'err':>7} {'final m':>8} "
+          f"{'R ref':>8} {'R mjx':>8} {'C ref':>6} {'C mjx':>6}")
+    for task in tasks:
+        env = envs_mjx.make(task, preset="bsg14")
+        replay = make_replay(env)
+        for f in sequence_files(task):
+            s = score(env, replay, np.load(f))
+            print(f"{f.stem:<40} {s['path_ref']:9.2f} {s['path_mjx']:9.2f} {100*s['path_err']:6.1f}% "
+                  f"{s['final_err_m']:8.2f} {s['return_ref']:8.1f} {s['return_mjx']:8.1f} "
+                  f"{s['cost_ref']:6.0f} {s['cost_mjx']:6.0f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
