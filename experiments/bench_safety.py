@@ -1,0 +1,78 @@
+"""Throughput of the safety-layer projection (shrl_jax.safety_layer.project_batch).
+
+Run: ``.venv/bin/python -m experiments.bench_safety`` (prints one JSON line per K).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from shrl_jax.safety_layer import project_batch
+
+
+def _random_instances(key: jax.Array, batch: int, k: int, a_dim: int):
+    """A mix of safe, singly and multiply active, and some infeasible instances."""
+    k_a, k_g, k_x, k_c, k_o = jax.random.split(key, 5)
+    action = 2.0 * jax.random.normal(k_a, (batch, a_dim))
+    g = jax.random.normal(k_g, (batch, k, a_dim))
+    x0 = jax.random.normal(k_x, (batch, a_dim))
+    c = jax.random.normal(k_c, (batch, k))
+    # Mostly feasible around x0; a negative offset now and then makes it infeasible.
+    offset = jax.random.normal(k_o, (batch, k)) + 0.5
+    h = c + jnp.einsum("bka,ba->bk", g, x0) + offset
+    return action, c, g, h
+
+
+def benchmark_projection(
+    batch: int = 4096, K: int = 2, A: int = 2, repeats: int = 20, seed: int = 0
+) -> dict:
+    """Projected actions per second of ``jax.jit(project_batch)`` on this machine.
+
+    Args:
+      batch: actions projected per call.
+      K: constraints per action.
+      A: action dimension.
+      repeats: timed calls after compilation; the median is reported.
+      seed: PRNG seed of the random instances.
+
+    Returns:
+      dict with ``actions_per_s`` (batch / median call time), ``median_s``,
+      ``min_s``, ``compile_s`` (lowering + compilation, timed separately from the
+      runs), ``batch``, ``K``, ``A``, ``repeats`` and ``backend``.
+    """
+    args = _random_instances(jax.random.key(seed), batch, K, A)
+    args = jax.block_until_ready(args)
+    fn = jax.jit(project_batch)
+
+    t0 = time.perf_counter()
+    compiled = fn.lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(*args))  # warm-up run, not timed
+
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - t0)
+    median_s = float(np.median(times))
+    return {
+        "K": K,
+        "A": A,
+        "batch": batch,
+        "repeats": repeats,
+        "compile_s": round(compile_s, 4),
+        "median_s": median_s,
+        "min_s": float(np.min(times)),
+        "actions_per_s": batch / median_s,
+        "backend": jax.default_backend(),
+    }
+
+
+if __name__ == "__main__":
+    for k in (1, 2, 4):
+        print(json.dumps(benchmark_projection(K=k)))

@@ -1,0 +1,434 @@
+"""Safety-layer action projection (Dalal et al. 2018; paper section 4.2, eq. 3).
+
+Given a linearised cost model ``c_i(s') ~ c_i(s) + g_i(s)^T a`` (paper eq. 2) with
+``K`` constraints, the safe action is the Euclidean projection of the proposed
+action ``a`` onto the polyhedron of actions that keep every predicted cost under
+its threshold (paper eq. 3)::
+
+    a* = argmin_x 1/2 ||x - a||^2   s.t.   c_i + g_i^T x <= h_i,  i = 1..K.
+
+The correction fed to the high level (paper section 4.3, eq. 4) is ``||a - a*||``.
+
+The closed form of Dalal et al. (``lambda_i = max(0, (g_i^T a + c_i - h_i) /
+(g_i^T g_i + eps))``, ``a* = a - lambda_{i*} g_{i*}``) is exact only while a single
+constraint is active. This module solves the small QP exactly for any active set by
+enumerating all ``2^K`` candidate active sets (see :func:`project_with_info`); with
+one active constraint its answer coincides with that closed form.
+
+Action bounds are deliberately *not* applied here: the projection ignores them.
+The caller decides what bounds mean (clip before projecting, clip after and accept
+that clipping can re-violate a constraint, or add the bounds as extra rows of
+``g``: a bound ``x_j <= u`` is the row ``g = e_j, c = 0, h = u``, which makes the
+projection respect it exactly).
+
+All functions are pure ``jax.numpy``, have static shapes, and can be ``jit``-ed and
+``vmap``-ed. ``project_batch`` is ``jax.vmap(project)``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+MAX_CONSTRAINTS = 6
+"""Largest ``K`` accepted: the solver builds ``2^K`` candidates per action."""
+
+DEFAULT_INFEASIBLE_PENALTY = 1e4
+"""Penalty weight ``rho`` of the fall-back used when the constraints are infeasible."""
+
+DEFAULT_ZERO_TOL = 1e-12
+"""Rows with ``||g_i|| <= zero_tol`` are treated as independent of the action."""
+
+_DEP_EPS = 64.0  # rows closer than this (in eps) to the span of others are dependent
+_FEAS_EPS = 256.0  # primal-feasibility tolerance, in eps times the problem scale
+
+
+class ProjectionInfo(NamedTuple):
+    """Everything :func:`project_with_info` knows about one projection."""
+
+    safe_action: jax.Array
+    """[A] the projected action ``a*`` (the input action itself when it is safe)."""
+    correction: jax.Array
+    """[] ``||a - a*||``, exactly 0.0 when the action was already safe."""
+    multipliers: jax.Array
+    """[K] Lagrange multipliers (``a - a* = sum_i lambda_i g_i``); 0 for inactive rows.
+    In the infeasible fall-back they are the penalty multipliers ``rho * violation``
+    (in the units of the original rows), not KKT multipliers."""
+    feasible: jax.Array
+    """[] bool: some action satisfies every constraint (within tolerance).
+    False if the rows with action dependence contradict each other, or if a row
+    with ``g_i ~ 0`` is violated (no action can fix it), or if ``valid`` is False."""
+    n_active: jax.Array
+    """[] int32: size of the active set the answer was computed on (0 when safe;
+    in the infeasible fall-back, the number of rows the penalty acts on)."""
+    max_violation: jax.Array
+    """[] ``max(0, max_i c_i + g_i^T a* - h_i)`` in the units of the costs."""
+    valid: jax.Array
+    """[] bool: inputs were finite and the result did not overflow. When False the
+    action is passed through (non-finite entries replaced by 0), correction,
+    multipliers and max_violation are 0, feasible is False and n_active is 0."""
+
+
+def _subset_masks(k: int) -> np.ndarray:
+    """All 2^k subsets of range(k) as a [2^k, k] bool array, smallest sets first.
+
+    Ordering by size makes ``argmin`` prefer the smaller of two equally good sets.
+    """
+    subsets = sorted(range(2**k), key=lambda s: (bin(s).count("1"), s))
+    return np.array([[(s >> i) & 1 for i in range(k)] for s in subsets], dtype=bool)
+
+
+def _cholesky(m: jax.Array, floor: float) -> list[list[jax.Array]]:
+    """Unrolled Cholesky factor of a batch of small SPD matrices [..., k, k].
+
+    Returns the lower factor as nested lists of [...] arrays (k is static and at
+    most MAX_CONSTRAINTS, so unrolling keeps every op a fused elementwise op).
+    Pivots are floored at ``floor`` (the regularisation), so linearly dependent
+    rows never divide by zero.
+    """
+    k = m.shape[-1]
+    low: list[list] = [[None] * k for _ in range(k)]
+    for j in range(k):
+        acc = m[..., j, j]
+        for p in range(j):
+            acc = acc - low[j][p] ** 2
+        piv = jnp.sqrt(jnp.maximum(acc, floor))
+        low[j][j] = piv
+        for i in range(j + 1, k):
+            acc = m[..., i, j]
+            for p in range(j):
+                acc = acc - low[i][p] * low[j][p]
+            low[i][j] = acc / piv
+    return low
+
+
+def _cholesky_solve(low: list[list[jax.Array]], rhs: jax.Array) -> jax.Array:
+    """Solve ``L L^T x = rhs`` for rhs [..., k] with the factor from _cholesky."""
+    k = len(low)
+    y: list[jax.Array] = []
+    for i in range(k):
+        acc = rhs[..., i]
+        for p in range(i):
+            acc = acc - low[i][p] * y[p]
+        y.append(acc / low[i][i])
+    x: list[jax.Array] = [None] * k  # type: ignore[list-item]
+    for i in reversed(range(k)):
+        acc = y[i]
+        for p in range(i + 1, k):
+            acc = acc - low[p][i] * x[p]
+        x[i] = acc / low[i][i]
+    return jnp.stack(x, axis=-1)
+
+
+def _affine_projections(
+    rows: jax.Array, masks: jax.Array, slack: jax.Array, dep_tol: float
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Minimum-norm ``d`` with ``rows_S d = slack_S``, for every subset ``S``.
+
+    rows: [K, A] unit rows; masks: [P, K] bool subsets; slack: [K].
+    Returns d [P, A], multipliers [P, K] (``d = -rows^T lam``), used [P, K].
+
+    Works on a QR factorisation ``rows_S^T = Q R`` by modified Gram-Schmidt,
+    unrolled over the static K: ``R^T y = slack_S``, ``d = Q y``, ``R lam = -y``.
+    Unlike the normal equations ``(G G^T) lam = -slack`` this loses only
+    ``eps / angle`` (not ``eps / angle^2``) for nearly parallel rows. A row whose
+    component orthogonal to the earlier rows of ``S`` is below ``dep_tol`` is
+    linearly dependent on them and is dropped from the set; nothing is lost,
+    since the set without it is enumerated as well.
+    """
+    k = rows.shape[0]
+    n_sets = masks.shape[0]
+    dtype = rows.dtype
+    q: list[jax.Array] = []  # [P, A] orthonormal directions (0 for unused rows)
+    r: dict[tuple[int, int], jax.Array] = {}  # R[j, i], j <= i, each [P]
+    used: list[jax.Array] = []
+    for i in range(k):
+        v = jnp.where(masks[:, i : i + 1], rows[i][None, :], 0.0).astype(dtype)
+        for j in range(i):
+            r[j, i] = jnp.sum(q[j] * v, axis=-1)
+            v = v - r[j, i][:, None] * q[j]
+        nrm = _safe_norm(v)
+        use = masks[:, i] & (nrm > dep_tol)
+        r[i, i] = jnp.where(use, nrm, 1.0)
+        q.append(jnp.where(use[:, None], v / r[i, i][:, None], 0.0))
+        for j in range(i):
+            r[j, i] = jnp.where(use, r[j, i], 0.0)
+        used.append(use)
+    # R^T y = slack_S (forward substitution)
+    y: list[jax.Array] = []
+    for i in range(k):
+        acc = jnp.broadcast_to(slack[i], (n_sets,)).astype(dtype)
+        for j in range(i):
+            acc = acc - r[j, i] * y[j]
+        y.append(jnp.where(used[i], acc / r[i, i], 0.0))
+    d = sum(q[i] * y[i][:, None] for i in range(k))
+    # R lam = -y (back substitution)
+    lam: list[jax.Array] = [None] * k  # type: ignore[list-item]
+    for i in reversed(range(k)):
+        acc = -y[i]
+        for j in range(i + 1, k):
+            acc = acc - r[i, j] * lam[j]
+        lam[i] = jnp.where(used[i], acc / r[i, i], 0.0)
+    return d, jnp.stack(lam, axis=-1), jnp.stack(used, axis=-1)
+
+
+def _safe_norm(v: jax.Array, axis: int = -1) -> jax.Array:
+    """Euclidean norm with a finite gradient at 0 (no inf * 0 in backprop)."""
+    sq = jnp.sum(v * v, axis=axis)
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
+def _check_shapes(action, c, g, h) -> tuple[int, int]:
+    if action.ndim != 1:
+        raise ValueError(f"action must have shape [A], got {action.shape}")
+    if g.ndim != 2 or g.shape[1] != action.shape[0]:
+        raise ValueError(f"g must have shape [K, A={action.shape[0]}], got {g.shape}")
+    k = g.shape[0]
+    if c.shape != (k,):
+        raise ValueError(f"c must have shape [K={k}], got {c.shape}")
+    if h.shape not in ((), (k,)):
+        raise ValueError(f"h must be a scalar or have shape [K={k}], got {h.shape}")
+    if k > MAX_CONSTRAINTS:
+        raise ValueError(
+            f"project supports at most {MAX_CONSTRAINTS} constraints (got K={k}): it "
+            f"enumerates 2^K active sets; use an iterative QP solver for more."
+        )
+    return k, action.shape[0]
+
+
+def project_with_info(
+    action: jax.Array,
+    c: jax.Array,
+    g: jax.Array,
+    h: jax.Array,
+    *,
+    infeasible_penalty: float = DEFAULT_INFEASIBLE_PENALTY,
+    zero_tol: float = DEFAULT_ZERO_TOL,
+) -> ProjectionInfo:
+    """Exact safety-layer projection (paper eq. 3) with diagnostics.
+
+    Solves ``min_x 1/2 ||x - a||^2  s.t.  c_i + g_i^T x <= h_i`` for one action.
+
+    Args:
+      action: [A] proposed action ``a``.
+      c: [K] current costs ``c_i(s)``.
+      g: [K, A] cost gradients ``g_i(s)`` (the cost model's output, paper eq. 2).
+      h: [K] or scalar thresholds ``h_i``.
+      infeasible_penalty: ``rho`` of the infeasible fall-back (see below).
+      zero_tol: rows with ``||g_i|| <= zero_tol`` are treated as constant in ``x``.
+
+    Returns:
+      A :class:`ProjectionInfo`.
+
+    Method. Rows are first normalised to unit length (the feasible set is
+    unchanged; violations become distances, so tolerances are scale-free), and the
+    problem is written for the displacement ``d = x - a``. For each of the ``2^K``
+    subsets ``S`` of rows, the candidate is the projection of ``a`` onto the affine
+    set ``{g_i^T x = h_i - c_i, i in S}``, ``d = -G_S^T lam``, computed from a
+    masked, unrolled QR factorisation of ``G_S^T`` (modified Gram-Schmidt; static
+    shapes, rows outside ``S`` are zeroed). Rows linearly dependent on earlier rows
+    of ``S`` (duplicates, parallel rows; orthogonal component below ``64 eps``) are
+    dropped from that candidate, so no system is ever singular. Among candidates
+    that are primal feasible (each row violated by at most ``256 eps`` times
+    ``|slack_i| + ||d||``), those that also have ``lam >= 0`` are preferred, and the
+    one nearest ``a`` is returned. This is exact: the projection is the unique
+    feasible point nearest ``a``, and it is itself a candidate, for the linearly
+    independent subset of its active rows that carries non-negative multipliers
+    (which always exists). With one active constraint this reproduces the closed
+    form of Dalal et al. (Limitation: a vertex formed by rows at an angle below
+    about ``64 eps`` radians, 8e-6 in float32, is treated as degenerate; the
+    instance may then be reported infeasible and take the fall-back below.)
+
+    Complexity: ``O(2^K (K^3 + K^2 A))`` per action, computed twice (feasible and
+    infeasible branches are both evaluated to keep the program branch-free). K is
+    limited to ``MAX_CONSTRAINTS`` (6); a larger K raises ValueError at trace time.
+
+    Safe actions: if ``c_i + g_i^T a <= h_i`` holds for every row, ``a`` is returned
+    bit-for-bit with correction exactly 0.0 (selected with ``where``).
+
+    Rows with ``g_i ~ 0`` (``||g_i|| <= zero_tol``) cannot be influenced by the
+    action: they are left out of the projection; if such a row is violated the
+    result is the projection onto the other rows and ``feasible`` is False.
+
+    Infeasible constraints (no ``x`` satisfies all rows with ``g_i != 0``): the
+    result is the exact minimiser of the penalised problem
+    ``1/2 ||x - a||^2 + rho/2 sum_i max(0, (c_i + g_i^T x - h_i) / ||g_i||)^2``
+    (summed squared *distances* to the violated half-spaces, ``rho =
+    infeasible_penalty``), again found by enumerating the ``2^K`` sets of violated
+    rows (each an SPD solve of ``(G_S G_S^T + I / rho) lam = -slack_S`` by an unrolled
+    Cholesky factorisation; it is never singular), keeping the candidate with the
+    smallest penalised objective (exact: that objective is strictly convex and its
+    minimiser is one of the candidates). It is unique and finite, and within
+    ``O(1/rho)`` of the point that minimises the summed squared distances and,
+    among those, is closest to ``a``.
+    ``feasible`` is False and the multipliers are ``rho * violation``.
+
+    Non-finite input (NaN or inf anywhere in ``action, c, g, h``): the action is
+    passed through with its non-finite entries replaced by 0, and ``valid`` and
+    ``feasible`` are False (likewise if the result overflows). Internally all
+    arithmetic runs on sanitised values, so neither outputs nor gradients contain
+    NaN for finite inputs (the map is piecewise affine in ``a``; gradients are those
+    of the selected piece).
+
+    Action bounds are ignored: the projection never clips (see the module docstring
+    for how a caller can impose bounds).
+    """
+    action = jnp.asarray(action)
+    c = jnp.asarray(c)
+    g = jnp.asarray(g)
+    h = jnp.asarray(h)
+    k, _ = _check_shapes(action, c, g, h)
+    dtype = jnp.result_type(action, c, g, h)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.dtype(jnp.float32)
+    dtype = jnp.promote_types(dtype, jnp.float32)
+    action, c, g = action.astype(dtype), c.astype(dtype), g.astype(dtype)
+    h = jnp.broadcast_to(h.astype(dtype), (k,))
+
+    if k == 0:
+        fin = jnp.all(jnp.isfinite(action))
+        return ProjectionInfo(
+            safe_action=jnp.where(jnp.isfinite(action), action, 0.0),
+            correction=jnp.zeros((), dtype),
+            multipliers=jnp.zeros((0,), dtype),
+            feasible=fin,
+            n_active=jnp.zeros((), jnp.int32),
+            max_violation=jnp.zeros((), dtype),
+            valid=fin,
+        )
+
+    eps = float(jnp.finfo(dtype).eps)
+    dep_tol = _DEP_EPS * eps
+    rtol = _FEAS_EPS * eps
+
+    # SANITISE: every later op sees finite numbers, so no NaN reaches a gradient.
+    input_finite = (
+        jnp.all(jnp.isfinite(action))
+        & jnp.all(jnp.isfinite(c))
+        & jnp.all(jnp.isfinite(g))
+        & jnp.all(jnp.isfinite(h))
+    )
+    a0 = jnp.where(jnp.isfinite(action), action, 0.0)
+    c0 = jnp.where(input_finite, c, 0.0)
+    g0 = jnp.where(input_finite, g, 0.0)
+    h0 = jnp.where(input_finite, h, 0.0)
+    a_in = jnp.where(input_finite, a0, 0.0)
+
+    # NORMALISE ROWS (max-abs scaling first, so the norm neither under- nor overflows)
+    gmax = jnp.max(jnp.abs(g0), axis=-1)
+    has_mag = gmax > 0
+    gscale = jnp.where(has_mag, gmax, 1.0)
+    gs = g0 / gscale[:, None]
+    sumsq = jnp.sum(gs * gs, axis=-1)
+    norm = jnp.where(has_mag, gscale * jnp.sqrt(jnp.where(has_mag, sumsq, 1.0)), 0.0)
+    zero = ~(norm > zero_tol)
+    norm_safe = jnp.where(zero, 1.0, norm)
+    gn = jnp.where(zero[:, None], 0.0, g0 / norm_safe[:, None])  # [K, A] unit rows
+
+    viol_raw = c0 + g0 @ a_in - h0  # > 0: row violated by the proposed action
+    ok_raw = viol_raw <= 0
+    a_safe = jnp.all(ok_raw | zero)  # everything the action can influence is fine
+    zero_violated = jnp.any(zero & ~ok_raw)
+    slack = jnp.where(zero, 0.0, -viol_raw / norm_safe)  # signed distance to wall i
+    # A tiny g_i with a large violation can overflow; flag it and compute on zeros.
+    slack_finite = jnp.all(jnp.isfinite(slack))
+    slack = jnp.where(slack_finite, slack, 0.0)
+    scale = jnp.max(jnp.abs(slack))
+
+    # CANDIDATE ACTIVE SETS
+    masks = jnp.asarray(_subset_masks(k)) & ~zero[None, :]  # [P, K]
+    maskf = masks.astype(dtype)
+    empty = ~jnp.any(masks, axis=-1)
+    gram = gn @ gn.T
+    eye = jnp.eye(k, dtype=dtype)
+    m_exact = maskf[:, :, None] * maskf[:, None, :] * gram + eye * (1.0 - maskf)[
+        :, None, :
+    ]
+    rhs = -maskf * slack  # [P, K]
+
+    # FEASIBLE BRANCH: exact projection onto each affine set, then select
+    d, lam, used = _affine_projections(gn, masks, slack, dep_tol)
+
+    d_sg, lam_sg = jax.lax.stop_gradient(d), jax.lax.stop_gradient(lam)
+    dist2 = jnp.sum(d_sg * d_sg, axis=-1)
+    slack_sg = jax.lax.stop_gradient(slack)
+    # Per-row tolerance: the rounding error of g_i^T d - slack_i scales with both.
+    tol = rtol * (jnp.abs(slack_sg)[None, :] + _safe_norm(d_sg)[:, None])  # [P, K]
+    resid = d_sg @ gn.T - slack_sg  # [P, K], > 0 violates
+    primal_ok = jnp.all((resid <= tol) | zero[None, :], axis=-1)
+    primal_ok = jnp.where(empty, jax.lax.stop_gradient(a_safe), primal_ok)
+    dual_ok = jnp.all(lam_sg >= -rtol * (scale + _safe_norm(d_sg))[:, None], axis=-1)
+    both_ok = primal_ok & dual_ok
+    inf = jnp.asarray(jnp.inf, dtype)
+    idx_both = jnp.argmin(jnp.where(both_ok, dist2, inf))
+    idx_primal = jnp.argmin(jnp.where(primal_ok, dist2, inf))
+    idx_feas = jnp.where(jnp.any(both_ok), idx_both, idx_primal)
+    feasible_x = jnp.any(primal_ok)
+
+    # INFEASIBLE BRANCH: exact minimiser of the quadratic-penalty problem
+    rho = jnp.asarray(infeasible_penalty, dtype)
+    low_p = _cholesky(m_exact + eye / rho, 1.0 / rho)
+    lam_p = _cholesky_solve(low_p, rhs)
+    d_p = -lam_p @ gn
+    d_p_sg = jax.lax.stop_gradient(d_p)
+    viol_p = jnp.where(
+        zero[None, :],
+        0.0,
+        jnp.maximum(d_p_sg @ gn.T - jax.lax.stop_gradient(slack), 0.0),
+    )
+    objective_p = 0.5 * jnp.sum(d_p_sg * d_p_sg, -1) + 0.5 * rho * jnp.sum(
+        viol_p * viol_p, -1
+    )
+    idx_pen = jnp.argmin(objective_p)
+
+    # SELECT
+    d_sel = jnp.where(feasible_x, d[idx_feas], d_p[idx_pen])
+    lam_sel = jnp.where(feasible_x, lam[idx_feas], lam_p[idx_pen])
+    set_sel = jnp.where(feasible_x, used[idx_feas], masks[idx_pen])
+    x = jnp.where(a_safe, a_in, a_in + d_sel)
+    correction = jnp.where(a_safe, 0.0, _safe_norm(x - a_in))
+    multipliers = jnp.where(a_safe | zero, 0.0, lam_sel / norm_safe)
+    n_active = jnp.where(a_safe, 0, jnp.sum(set_sel.astype(jnp.int32)))
+    max_violation = jnp.maximum(jnp.max(c0 + g0 @ x - h0), 0.0)
+
+    valid = (
+        input_finite
+        & slack_finite
+        & jnp.all(jnp.isfinite(x))
+        & jnp.isfinite(correction)
+        & jnp.all(jnp.isfinite(multipliers))
+        & jnp.isfinite(max_violation)
+    )
+    return ProjectionInfo(
+        safe_action=jnp.where(valid, x, a0),
+        correction=jnp.where(valid, correction, 0.0),
+        multipliers=jnp.where(valid, multipliers, 0.0),
+        feasible=valid & feasible_x & ~zero_violated,
+        n_active=jnp.where(valid, n_active, 0).astype(jnp.int32),
+        max_violation=jnp.where(valid, max_violation, 0.0),
+        valid=valid,
+    )
+
+
+def project(
+    action: jax.Array, c: jax.Array, g: jax.Array, h: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """Safe action and correction ``(a*, ||a - a*||)`` for one action (paper eq. 3).
+
+    ``action`` [A], ``c`` [K], ``g`` [K, A], ``h`` [K] (or scalar). Exact for any
+    number of simultaneously active constraints; a safe action comes back
+    unchanged with correction 0.0. Action bounds are ignored (no clipping). See
+    :func:`project_with_info` for the method, the infeasible and non-finite cases,
+    and the flags a trainer may want to log.
+    """
+    info = project_with_info(action, c, g, h)
+    return info.safe_action, info.correction
+
+
+project_batch = jax.vmap(project)
+"""``project`` over a leading batch axis of every argument: [B, A], [B, K],
+[B, K, A], [B, K] -> ([B, A], [B]). Wrap in ``jax.jit`` at the call site."""
