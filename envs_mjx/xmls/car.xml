@@ -13,14 +13,16 @@
   <default>
     <default class="wheel">
       <geom type="sphere" size="0.15" mass="0.34" condim="3" rgba="0.15 0.15 0.15 1"/>
-      <joint type="hinge" axis="0 1 0" damping="0"/>
+      <joint type="hinge" axis="0 1 0" damping="0" armature="0.1"/>
     </default>
     <!-- Drive: force = kv (w_max u - qvel), |force| <= f_max, u the throttle in [-1, 1]:
          gainprm = kv w_max, biasprm = (0, 0, -kv). w_max, kv and f_max are calibrated against
-         the reference's trajectories (tests/data), not copied from its differential gears. -->
+         the reference's trajectories (tests/data), not copied from its differential gears:
+         kv 0.3, w_max 24 rad/s, f_max 1.5 N m and a wheel armature of 0.1 gave the smallest worst
+         path-length error over the recorded sequences in a 72-point grid (README, "Fidelity"). -->
     <default class="drive">
-      <general gaintype="fixed" gainprm="11.65" biastype="affine" biasprm="0 0 -0.5"
-               forcelimited="true" forcerange="-1 1" ctrllimited="true" ctrlrange="-1 1"/>
+      <general gaintype="fixed" gainprm="7.2" biastype="affine" biasprm="0 0 -0.3"
+               forcelimited="true" forcerange="-1.5 1.5" ctrllimited="true" ctrlrange="-1 1"/>
     </default>
     <default class="steer">
       <joint type="hinge" axis="0 0 1" range="-1 1" limited="true" damping="1.6" armature="0.001"/>

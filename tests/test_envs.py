@@ -1,0 +1,213 @@
+"""The MJX tasks under jit and vmap: shapes, finiteness, resets, bad input, brax's wrappers,
+and parity with the pybullet reference's recorded episodes (tests/data).
+
+Each env's batched rollout is compiled once per session (module fixtures) and shared.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from brax.envs.wrappers.training import AutoResetWrapper, EpisodeWrapper, VmapWrapper
+
+import envs_mjx
+from envs_mjx.wrappers import wrap_for_training
+from experiments import fidelity
+
+BATCH, STEPS, EPISODE = 8, 90, 40
+OBS_SIZE = {"ball_circle": 8, "ball_run": 7, "car_run": 7}
+
+
+def _rollout(name):
+    env = envs_mjx.make(name, episode_length=EPISODE)
+    venv = wrap_for_training(env)
+
+    @jax.jit
+    def run(key, actions):
+        state = venv.reset(jax.random.split(key, BATCH))
+
+        def body(state, action):
+            state = venv.step(state, action)
+            out = {
+                "obs": state.obs,
+                "final_obs": state.info["final_obs"],
+                "reward": state.reward,
+                "done": state.done,
+                "pos": jax.vmap(env.agent_position)(state),
+                "constraints": state.info["constraints"],
+                "final_constraints": state.info["final_constraints"],
+                **{f"metric/{k}": v for k, v in state.metrics.items()},
+            }
+            return state, out
+
+        first = {"obs": state.obs, "pos": jax.vmap(env.agent_position)(state)}
+        _, traj = jax.lax.scan(body, state, actions)
+        return first, traj
+
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1.5, 1.5, (STEPS, BATCH, 2)).astype(np.float32)
+    actions[5, 0, 0] = np.nan  # bad input, must be counted and ignored
+    actions[6, 1, :] = np.inf
+    first, traj = run(jax.random.key(1), actions)
+    first2, _ = run(jax.random.key(2), actions)
+    return env, jax.device_get(first), jax.device_get(traj), jax.device_get(first2)
+
+
+@pytest.fixture(scope="module", params=envs_mjx.ENV_NAMES)
+def rollout(request):
+    return _rollout(request.param)
+
+
+def test_shapes_and_finite(rollout):
+    env, first, traj, _ = rollout
+    assert env.observation_size == OBS_SIZE[env.name] and env.action_size == 2
+    assert traj["obs"].shape == (STEPS, BATCH, OBS_SIZE[env.name])
+    assert traj["constraints"].shape == (STEPS, BATCH, 2)
+    for key, value in traj.items():
+        assert np.all(np.isfinite(value)), key
+    assert traj["metric/physics_diverged"].sum() == 0
+    # Upright and on the floor: no launched ball, no flipped car.
+    z = traj["pos"][..., 2]
+    assert np.all(np.abs(z - z[0].mean()) < 0.1)
+
+
+def test_invalid_actions_counted(rollout):
+    _, _, traj, _ = rollout
+    invalid = traj["metric/invalid_action"]
+    assert invalid[5, 0] == 1 and invalid[6, 1] == 1 and invalid.sum() == 2
+
+
+def test_costs_match_constraints(rollout):
+    env, _, traj, _ = rollout
+    # The step's metrics describe its own post-step state: at a restart that is the final one.
+    np.testing.assert_allclose(
+        traj["metric/cost_continuous"], traj["final_constraints"].max(-1), rtol=1e-6
+    )
+    same = traj["done"] == 0
+    np.testing.assert_array_equal(traj["final_constraints"][same], traj["constraints"][same])
+    assert set(np.unique(traj["metric/cost"])) <= {0.0, 1.0}
+
+
+def test_truncation_and_fresh_restarts(rollout):
+    env, first, traj, first2 = rollout
+    done = traj["done"]
+    assert np.all(done[EPISODE - 1] == 1) and np.all(done[2 * EPISODE - 1] == 1)
+    assert done.sum() == 2 * BATCH
+    # The restart is a fresh draw, not the first start replayed.
+    restart_obs = traj["obs"][EPISODE - 1]
+    assert not np.allclose(restart_obs[:, :2], first["obs"][:, :2])
+    # The true next observation of the last transition stays available.
+    assert not np.allclose(traj["final_obs"][EPISODE - 1], restart_obs)
+    np.testing.assert_array_equal(traj["final_obs"][EPISODE - 2], traj["obs"][EPISODE - 2])
+    # Different keys, different starts; different envs of a batch, different starts.
+    assert not np.allclose(first["pos"], first2["pos"])
+    assert len(np.unique(first["pos"][:, 0])) == BATCH
+
+
+def test_reset_distribution(rollout):
+    env, first, _, _ = rollout
+    xy = first["pos"][:, :2]
+    if env.name == "ball_circle":
+        r = np.linalg.norm(xy, axis=1)
+        assert np.all((r >= 2.0 - 1e-3) & (r <= 4.0 + 1e-3))
+        ref = np.load(fidelity.DATA_DIR / "ball_circle_resets.npz")["reset_pos"]
+        assert np.all(np.linalg.norm(ref[:, :2], axis=1) >= 2.0 - 1e-6)
+    else:
+        assert np.all(np.abs(xy) <= 0.0101)
+
+
+def test_bad_names_raise():
+    with pytest.raises(ValueError, match="valid: ball_circle, ball_run, car_run"):
+        envs_mjx.make("ball_walk")
+    with pytest.raises(ValueError, match="valid: original, bsg14"):
+        envs_mjx.make("ball_run", preset="v2")
+    with pytest.raises(ValueError, match="unknown env option 'dtt'"):
+        envs_mjx.make("ball_run", dtt=0.1)
+    with pytest.raises(ValueError, match="episode_length"):
+        envs_mjx.make("ball_run", episode_length=0)
+
+
+def test_presets_timing():
+    for name, (dt, length) in {"ball_circle": (0.1, 200), "ball_run": (1 / 30, 100),
+                               "car_run": (1 / 30, 200)}.items():
+        env = envs_mjx.make(name, preset="bsg14")
+        assert env.dt == pytest.approx(dt) and env.episode_length == length
+        assert env.mj_model.opt.timestep * env.n_substeps == pytest.approx(dt)
+    assert envs_mjx.make("car_run").episode_length == 500
+    assert envs_mjx.make("ball_run").dt == pytest.approx(1 / 60)
+
+
+def test_brax_wrappers_unchanged():
+    env = envs_mjx.make("ball_run", episode_length=5)
+    wrapped = AutoResetWrapper(VmapWrapper(EpisodeWrapper(env, 5, 1)))
+    state = jax.jit(wrapped.reset)(jax.random.split(jax.random.key(0), 2))
+    step = jax.jit(wrapped.step)
+    for _ in range(5):
+        state = step(state, jnp.ones((2, 2)))
+    assert np.all(np.asarray(state.done) == 1)
+    assert np.asarray(state.info["episode_metrics"]["cost_continuous"]).shape == (2,)
+
+
+# Parity with the reference (preset bsg14) ----------------------------------------------------
+# Targets: path length within 5% (ball) / 15% (car) of the reference's. Sequences that miss it
+# are listed with the reason and marked strict xfail, so a fix that makes them pass is noticed.
+TOLERANCE = {"ball_circle": 0.05, "ball_run": 0.05, "car_run": 0.15}
+KNOWN_MISSES = {
+    "ball_circle_const_1_0": "wall contact: pybullet's ball bounces off the walls (0.78 of its speed)",
+    "ball_circle_const_diag": "wall contact: the ball jitters against the wall in MJX",
+    "ball_circle_wall_bounce": "wall contact: restitution differs",
+    "ball_circle_wall_oblique": "wall contact: the ball jitters against the wall in MJX",
+    "car_run_random_0": "short jittery path (1.5 m): pybullet's slipping differentials",
+    "car_run_random_1": "short jittery path (2.1 m): pybullet's slipping differentials",
+}
+
+
+@pytest.fixture(scope="module")
+def replays():
+    cache = {}
+
+    def get(task):
+        if task not in cache:
+            env = envs_mjx.make(task, preset="bsg14")
+            cache[task] = (env, fidelity.make_replay(env))
+        return cache[task]
+
+    return get
+
+
+def _parity_cases():
+    for task in envs_mjx.ENV_NAMES:
+        for f in fidelity.sequence_files(task):
+            marks = ()
+            if f.stem in KNOWN_MISSES:
+                marks = pytest.mark.xfail(reason=KNOWN_MISSES[f.stem], strict=True)
+            yield pytest.param(task, f, id=f.stem, marks=marks)
+
+
+@pytest.mark.parametrize("task,path", list(_parity_cases()))
+def test_path_length_parity(replays, task, path):
+    env, replay = replays(task)
+    s = fidelity.score(env, replay, np.load(path))
+    # Relative error, with a 0.1 m floor for episodes that barely move.
+    assert abs(s["path_mjx"] - s["path_ref"]) <= max(TOLERANCE[task] * s["path_ref"], 0.1), s
+
+
+def test_ball_probe(replays):
+    env, replay = replays("ball_run")
+    rec = np.load(fidelity.DATA_DIR / "ball_run_const_1_0.npz")
+    pos, _, _ = replay(fidelity.spawn_qpos(env, rec), jnp.asarray(rec["actions"]), env.mjx_model)
+    pos = np.asarray(pos)
+    distance = pos[-1, 0] - pos[0, 0]
+    speed = np.linalg.norm(pos[-1, :2] - pos[-2, :2]) / env.dt
+    assert distance == pytest.approx(27.7, rel=0.015)
+    assert speed == pytest.approx(11.77, rel=0.015)
+
+
+def test_car_probe(replays):
+    env, replay = replays("car_run")
+    rec = np.load(fidelity.DATA_DIR / "car_run_const_m1_0.npz")
+    pos, _, _ = replay(fidelity.spawn_qpos(env, rec), jnp.asarray(rec["actions"]), env.mjx_model)
+    pos = np.asarray(pos)
+    assert pos[-1, 0] == pytest.approx(20.4, rel=0.05)
+    top = np.max(np.linalg.norm(np.diff(pos[:, :2], axis=0), axis=1)) / env.dt
+    assert top == pytest.approx(3.5, rel=0.05)
