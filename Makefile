@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(PY) -m experiments.run
+	$(PY) -m experiments.launch -- $(PY) -m experiments.run
 
 test: $(STAMP)
 	$(PY) -m experiments.launch -- $(PY) -m pytest -q

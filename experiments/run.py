@@ -8,6 +8,9 @@ from __future__ import annotations
 import sys
 import time
 
+from envs_mjx import ENV_NAMES, PRESET_NAMES
+from experiments.cli import parse_overrides
+
 DEFAULTS = {"env": "all", "preset": "original", "batch": 256, "steps": 200, "seed": 0}
 DOCS = {
     "env": "task to roll out: ball_circle, ball_run, car_run, or all",
@@ -18,34 +21,12 @@ DOCS = {
 }
 
 
-def parse(argv: list[str]) -> dict:
-    import difflib
-
-    cfg = dict(DEFAULTS)
-    for arg in argv:
-        if arg == "help":
-            for k, v in cfg.items():
-                print(f"{k}={v}  # {DOCS[k]}")
-            sys.exit(0)
-        key, sep, value = arg.partition("=")
-        if not sep:
-            raise SystemExit(f"error: expected key=value, got {arg!r}")
-        if key not in DEFAULTS:
-            close = difflib.get_close_matches(key, DEFAULTS, n=3) or list(DEFAULTS)
-            raise SystemExit(f"error: unknown option {key!r}; valid: {', '.join(close)}")
-        if isinstance(DEFAULTS[key], int):
-            try:
-                value = int(value)
-            except ValueError:
-                raise SystemExit(f"error: {key} must be an integer, got {value!r}") from None
-            if value < (0 if key == "seed" else 1):
-                raise SystemExit(f"error: {key} must be positive, got {value}")
-        cfg[key] = value
-    return cfg
-
-
 def main(argv: list[str]) -> int:
-    cfg = parse(argv)
+    env_choices = ("all", *ENV_NAMES)
+    cfg = parse_overrides(argv, DEFAULTS, DOCS, {"env": env_choices, "preset": PRESET_NAMES})
+    for key in ("batch", "steps"):
+        if cfg[key] < 1:
+            raise SystemExit(f"error: {key} must be at least 1, got {cfg[key]}")
     import jax
 
     import envs_mjx
@@ -53,10 +34,7 @@ def main(argv: list[str]) -> int:
 
     names = envs_mjx.ENV_NAMES if cfg["env"] == "all" else (cfg["env"],)
     for name in names:
-        try:
-            env = envs_mjx.make(name, preset=cfg["preset"])
-        except ValueError as e:
-            raise SystemExit(f"error: {e}") from None
+        env = envs_mjx.make(name, preset=cfg["preset"])
         venv = wrap_for_training(env)
         batch, steps = cfg["batch"], cfg["steps"]
 
