@@ -20,6 +20,12 @@ def _convert(key: str, value: str, default):
         if value.lower() in _FALSE:
             return False
         raise SystemExit(f"error: {key} must be true or false, got {value!r}")
+    if isinstance(default, tuple):
+        try:
+            return tuple(int(x) for x in value.split(",") if x.strip())
+        except ValueError:
+            raise SystemExit(
+                f"error: {key} must be comma-separated integers, got {value!r}") from None
     for kind, word in ((int, "an integer"), (float, "a number")):
         if isinstance(default, kind):
             try:
@@ -48,6 +54,8 @@ def parse_overrides(argv: list[str], defaults: dict, docs: dict,
         value = _convert(key, value, defaults[key])
         if isinstance(value, (int, float)) and not isinstance(value, bool) and value < 0:
             raise SystemExit(f"error: {key} must not be negative, got {value}")
+        if isinstance(value, tuple) and any(v < 0 for v in value):
+            raise SystemExit(f"error: {key} must not be negative, got {arg.partition('=')[2]}")
         if key in choices and value not in choices[key]:
             close = difflib.get_close_matches(str(value), choices[key], n=3) or choices[key]
             raise SystemExit(f"error: unknown {key} {value!r}; valid: {', '.join(close)}")
