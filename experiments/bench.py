@@ -1,6 +1,6 @@
 """Throughput benchmarks; writes the tables of BENCHMARKS.md.
 
-    python -m experiments.bench envs [--quick]
+    python -m experiments.bench [envs|safety|all] [--quick]
 
 envs: env steps/s of each task (preset bsg14, the only version the reference package ships) at
 batch 1, 256, 1024 and 4096: uniformly random actions, every substep, restarts included. The
@@ -196,6 +196,34 @@ def bench_envs(quick: bool) -> str:
     )
 
 
+def _run_pinned(args: list[str], core: int | None = None, timeout: float = 1800) -> dict:
+    """Runs `python -m experiments.bench <args>` pinned to one core; returns its JSON line."""
+    core = _cores()[0] if core is None else core
+    cmd = ["taskset", "-c", str(core), sys.executable, "-m", "experiments.bench", *args]
+    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=timeout)
+    if out.returncode != 0:
+        raise RuntimeError(f"benchmark worker {args} failed: {out.stderr[-500:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def bench_safety(quick: bool) -> str:
+    """Projected actions per second of the safety layer (one pinned core), K = 1, 2, 4."""
+    rows = []
+    for k in (1, 2, 4):
+        r = _run_pinned(["_safety", str(k), "5" if quick else "20"])
+        rows.append(f"| {k} | {r['batch']} | {r['actions_per_s']:,.0f} | "
+                    f"{1e3 * r['median_s']:.2f} | {r['compile_s']:.1f} |")
+        print(rows[-1], flush=True)
+    cmd = "python -m experiments.bench safety" + (" --quick" if quick else "")
+    return (
+        f"### Safety-layer projection\n\nCommand: `{cmd}` (`jit(vmap(project))`, A = 2, "
+        f"exact active-set enumeration; one core; median of repeats)\n\n"
+        f"Machine: {machine_stamp()}\n\n"
+        "| K constraints | batch | projected actions/s | ms per batch | compile s |\n"
+        "|---|---|---|---|---|\n" + "\n".join(rows) + "\n"
+    )
+
+
 def write_section(name: str, body: str) -> None:
     """Replaces the section between markers `<!-- bench:name -->` in BENCHMARKS.md."""
     start, end = f"<!-- bench:{name} -->", f"<!-- /bench:{name} -->"
@@ -209,18 +237,26 @@ def write_section(name: str, body: str) -> None:
 
 
 def main(argv: list[str]) -> int:
+    if argv[:1] == ["_safety"]:
+        from experiments.bench_safety import benchmark_projection
+
+        print(json.dumps(benchmark_projection(batch=4096, K=int(argv[1]), repeats=int(argv[2]))))
+        return 0
     if argv[:1] == ["_worker"]:
         task, batch, steps, repeats = argv[1], int(argv[2]), int(argv[3]), int(argv[4])
         print(json.dumps(_worker(task, batch, steps, repeats)))
         return 0
     quick = "--quick" in argv
     targets = [a for a in argv if not a.startswith("--")] or ["all"]
-    valid = ("envs", "all")
+    valid = ("envs", "safety", "all")
     for t in targets:
         if t not in valid:
             print(f"error: unknown benchmark {t!r}; valid: {', '.join(valid)}", file=sys.stderr)
             return 2
-    write_section("envs", bench_envs(quick))
+    sections = {"safety": bench_safety, "envs": bench_envs}
+    for name, bench in sections.items():
+        if name in targets or "all" in targets:
+            write_section(name, bench(quick))
     print(f"wrote {BENCH_FILE}")
     return 0
 
