@@ -1,0 +1,77 @@
+"""Probe environments with known values, for testing learners (brax `Env` interface).
+
+They carry the same metrics and info as the safety tasks (`cost`, `cost_continuous`,
+`constraints`), so the trainer runs on them unchanged, and compile in seconds.
+
+* `bandit`: one-step episodes that terminate; reward -||a - a0||^2 with a0 = (0.3, -0.5).
+  Q(s, a) = r(a) exactly and the optimal action is a0.
+* `constant`: reward 1 every step, never terminates, truncated by the time limit.
+  With bootstrapping through truncation Q = 1 / (1 - gamma) everywhere; treating the time
+  limit as terminal would give less.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env, State
+
+BANDIT_TARGET = (0.3, -0.5)
+
+
+class ProbeEnv(Env):
+    def __init__(self, kind: str, episode_length: int = 4, obs_size: int = 3):
+        if kind not in PROBE_KINDS:
+            raise ValueError(f"unknown probe {kind!r}; valid: {', '.join(PROBE_KINDS)}")
+        self.kind = kind
+        self.name = f"probe_{kind}"
+        self.episode_length = 1 if kind == "bandit" else episode_length
+        self._obs_size = obs_size
+        self.num_constraints = 2
+
+    @property
+    def observation_size(self) -> int:
+        return self._obs_size
+
+    @property
+    def action_size(self) -> int:
+        return 2
+
+    @property
+    def backend(self) -> str:
+        return "probe"
+
+    def _obs(self, key):
+        # Random observations the value must not depend on (it is the same everywhere).
+        return jax.random.uniform(key, (self._obs_size,), minval=-1.0, maxval=1.0)
+
+    def reset(self, rng: jax.Array) -> State:
+        key_obs, key_next = jax.random.split(rng)
+        zero = jnp.zeros(())
+        metrics = {"cost": zero, "cost_continuous": zero}
+        info = {"probe_key": key_next, "constraints": jnp.zeros((2,))}
+        return State(None, self._obs(key_obs), zero, zero, metrics, info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        action = jnp.clip(action, -1.0, 1.0)
+        key_obs, key_next = jax.random.split(state.info["probe_key"])
+        if self.kind == "bandit":
+            reward = -jnp.sum((action - jnp.asarray(BANDIT_TARGET)) ** 2)
+            done = jnp.ones(())
+        else:
+            reward = jnp.ones(())
+            done = jnp.zeros(())
+        constraints = jnp.stack([action[0], -action[0]])
+        metrics = {"cost": (action[0] > 0.5).astype(jnp.float32),
+                   "cost_continuous": jnp.max(constraints)}
+        info = {**state.info, "probe_key": key_next, "constraints": constraints}
+        return state.replace(obs=self._obs(key_obs), reward=reward, done=done,
+                             metrics=metrics, info=info)
+
+
+PROBE_KINDS = ("bandit", "constant")
+PROBE_NAMES = tuple(f"probe_{k}" for k in PROBE_KINDS)
+
+
+def make_probe(name: str, **kwargs) -> ProbeEnv:
+    return ProbeEnv(name.removeprefix("probe_"), **kwargs)

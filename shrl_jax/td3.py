@@ -1,0 +1,201 @@
+"""TD3 (Fujimoto et al. 2018) as pure functions over a pytree state: init, act, update.
+
+Twin critics, target policy smoothing (noise N(0, 0.2) clipped to +-0.5, in action units
+scaled by the action's half-range), actor and target updates every `policy_delay` critic
+updates, Polyak targets with `tau`. See ../shared/reference/algorithms.md ("TD3").
+
+The critic regresses onto (TD3 paper, eq. 10; terminal = 1 only on a true termination,
+never on a time-limit truncation)::
+
+    y = r + gamma * (1 - terminal) * min_j Q'_j(s', clip(pi'(s') + eps, lo, hi)),
+    eps = clip(N(0, sigma), -c, c)
+
+and the actor ascends Q_1(s, pi(s)) (deterministic policy gradient).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+
+@dataclasses.dataclass(frozen=True)
+class TD3Config:
+    """TD3's hyperparameters (defaults chosen for CPU speed; see README, "Trainer")."""
+
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer widths of actor and critics (ReLU). The paper's HIRO uses 300-300."""
+    actor_lr: float = 3e-4
+    """Adam learning rate of the actor (paper: 1e-4)."""
+    critic_lr: float = 1e-3
+    """Adam learning rate of the twin critics (paper: 1e-3)."""
+    gamma: float = 0.99
+    """Discount factor."""
+    tau: float = 0.005
+    """Polyak rate of the target networks."""
+    policy_noise: float = 0.2
+    """Std of the target policy smoothing noise, in units of the action half-range."""
+    noise_clip: float = 0.5
+    """Clip of the target policy smoothing noise, in units of the action half-range."""
+    policy_delay: int = 2
+    """Critic updates per actor and target update."""
+    batch_size: int = 256
+    """Transitions per gradient update."""
+    buffer_size: int = 100_000
+    """Replay capacity per seed (capped at the run's total transitions)."""
+    warmup_steps: int = 2_500
+    """Env steps per seed of uniform random actions before learning starts."""
+    expl_noise: float = 0.1
+    """Std of the Gaussian exploration noise, in units of the action half-range."""
+    updates_per_step: int = 1
+    """Gradient updates per trainer step (one step = one action in each of num_envs envs)."""
+
+
+class Transition(NamedTuple):
+    obs: jax.Array
+    action: jax.Array
+    reward: jax.Array
+    next_obs: jax.Array
+    """The true next observation (`info["final_obs"]` at an episode's last step)."""
+    terminal: jax.Array
+    """1.0 where the episode ended by termination (no bootstrap); truncation is 0."""
+
+
+class Actor(nn.Module):
+    hidden: tuple[int, ...]
+    action_size: int
+
+    @nn.compact
+    def __call__(self, obs):
+        x = obs
+        for width in self.hidden:
+            x = nn.relu(nn.Dense(width)(x))
+        return jnp.tanh(nn.Dense(self.action_size)(x))
+
+
+class TwinCritic(nn.Module):
+    hidden: tuple[int, ...]
+
+    @nn.compact
+    def __call__(self, obs, action):
+        x0 = jnp.concatenate([obs, action], axis=-1)
+        qs = []
+        for _ in range(2):
+            x = x0
+            for width in self.hidden:
+                x = nn.relu(nn.Dense(width)(x))
+            qs.append(nn.Dense(1)(x)[..., 0])
+        return qs[0], qs[1]
+
+
+@struct.dataclass
+class TD3State:
+    actor: dict
+    critic: dict
+    target_actor: dict
+    target_critic: dict
+    actor_opt: optax.OptState
+    critic_opt: optax.OptState
+
+
+class TD3:
+    """TD3 for one agent; `low`/`high` are the action bounds (arrays of [action_size])."""
+
+    def __init__(self, cfg: TD3Config, obs_size: int, action_size: int,
+                 low: float | jax.Array = -1.0, high: float | jax.Array = 1.0):
+        self.cfg = cfg
+        self.obs_size = obs_size
+        self.action_size = action_size
+        self.low = jnp.broadcast_to(jnp.asarray(low, jnp.float32), (action_size,))
+        self.high = jnp.broadcast_to(jnp.asarray(high, jnp.float32), (action_size,))
+        self.actor_net = Actor(tuple(cfg.hidden), action_size)
+        self.critic_net = TwinCritic(tuple(cfg.hidden))
+        self.actor_tx = optax.adam(cfg.actor_lr)
+        self.critic_tx = optax.adam(cfg.critic_lr)
+
+    @property
+    def half_range(self) -> jax.Array:
+        return (self.high - self.low) / 2
+
+    def _scale(self, unit_action):
+        return self.low + (unit_action + 1.0) * self.half_range
+
+    def init(self, key: jax.Array) -> TD3State:
+        k_actor, k_critic = jax.random.split(key)
+        obs = jnp.zeros((1, self.obs_size))
+        act = jnp.zeros((1, self.action_size))
+        actor = self.actor_net.init(k_actor, obs)
+        critic = self.critic_net.init(k_critic, obs, act)
+        return TD3State(actor=actor, critic=critic, target_actor=actor, target_critic=critic,
+                        actor_opt=self.actor_tx.init(actor),
+                        critic_opt=self.critic_tx.init(critic))
+
+    def policy(self, params: dict, obs: jax.Array) -> jax.Array:
+        """The deterministic policy pi(s), in env units."""
+        return self._scale(self.actor_net.apply(params, obs))
+
+    def explore(self, state: TD3State, obs: jax.Array, key: jax.Array) -> jax.Array:
+        """pi(s) plus Gaussian exploration noise, clipped to the bounds."""
+        noise = jax.random.normal(key, obs.shape[:-1] + (self.action_size,))
+        action = self.policy(state.actor, obs) + self.cfg.expl_noise * self.half_range * noise
+        return jnp.clip(action, self.low, self.high)
+
+    def random_action(self, key: jax.Array, batch_shape: tuple[int, ...]) -> jax.Array:
+        """Uniform random actions within the bounds (warm-up)."""
+        return jax.random.uniform(key, batch_shape + (self.action_size,),
+                                  minval=self.low, maxval=self.high)
+
+    def q_values(self, params: dict, obs: jax.Array, action: jax.Array):
+        return self.critic_net.apply(params, obs, action)
+
+    def update(self, state: TD3State, batch: Transition, key: jax.Array,
+               update_actor: jax.Array | bool) -> tuple[TD3State, dict]:
+        """One critic update, then (when `update_actor`) an actor and Polyak target update.
+
+        `update_actor` should be unbatched (the trainer derives it from its global update
+        counter), so that under `vmap` over seeds the `cond` stays a real branch.
+        """
+        cfg = self.cfg
+        noise = jax.random.normal(key, batch.action.shape) * cfg.policy_noise
+        noise = jnp.clip(noise, -cfg.noise_clip, cfg.noise_clip) * self.half_range
+        next_action = jnp.clip(self.policy(state.target_actor, batch.next_obs) + noise,
+                               self.low, self.high)
+        tq1, tq2 = self.q_values(state.target_critic, batch.next_obs, next_action)
+        target = batch.reward + cfg.gamma * (1.0 - batch.terminal) * jnp.minimum(tq1, tq2)
+        target = jax.lax.stop_gradient(target)
+
+        def critic_loss(params):
+            q1, q2 = self.q_values(params, batch.obs, batch.action)
+            loss = jnp.mean((q1 - target) ** 2) + jnp.mean((q2 - target) ** 2)
+            return loss, q1
+
+        (c_loss, q1), grads = jax.value_and_grad(critic_loss, has_aux=True)(state.critic)
+        updates, critic_opt = self.critic_tx.update(grads, state.critic_opt, state.critic)
+        critic = optax.apply_updates(state.critic, updates)
+        state = state.replace(critic=critic, critic_opt=critic_opt)
+
+        def actor_step(state):
+            def actor_loss(params):
+                q1, _ = self.q_values(state.critic, batch.obs, self.policy(params, batch.obs))
+                return -jnp.mean(q1)
+
+            a_loss, grads = jax.value_and_grad(actor_loss)(state.actor)
+            updates, actor_opt = self.actor_tx.update(grads, state.actor_opt, state.actor)
+            actor = optax.apply_updates(state.actor, updates)
+            polyak = lambda t, s: (1 - cfg.tau) * t + cfg.tau * s  # noqa: E731
+            return state.replace(
+                actor=actor, actor_opt=actor_opt,
+                target_actor=jax.tree.map(polyak, state.target_actor, actor),
+                target_critic=jax.tree.map(polyak, state.target_critic, state.critic),
+            ), a_loss
+
+        state, a_loss = jax.lax.cond(update_actor, actor_step,
+                                     lambda s: (s, jnp.zeros((), jnp.float32)), state)
+        metrics = {"loss/critic": c_loss, "loss/actor": a_loss, "train/q_mean": jnp.mean(q1)}
+        return state, metrics
