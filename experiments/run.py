@@ -1,68 +1,109 @@
-"""The main job. Until the trainer lands, a short batched rollout of each task with its speed.
+"""Train an agent: `python -m experiments.run env=<task> algo=<algo> [key=value ...]`.
 
-    python -m experiments.run [env=ball_run] [preset=original|bsg14] [batch=256] [steps=200] [seed=0]
+    python -m experiments.run                                  # short td3 run on ball_run
+    python -m experiments.run env=car_run algo=td3 seeds=8 steps=200000 out=runs/car8
+    python -m experiments.run out=runs/car8 resume=true        # after a crash or a kill
+    python -m experiments.run env=ball_circle td3.batch_size=100 td3.hidden=300,300 help
+
+Every field of `shrl_jax.trainer.RunConfig` is an option, nested ones dotted (`td3.tau=0.01`);
+`help` prints the resolved config with each field's doc. Bad input ends with a one-line error
+and exit status 1. The run directory holds config.json, metrics.csv, checkpoints/, curve.png
+and, once the run has finished, summary.json (see `shrl_jax.runner`).
 """
 
 from __future__ import annotations
 
+import json
+import shutil
 import sys
 import time
+from pathlib import Path
 
 from envs_mjx import ENV_NAMES, PRESET_NAMES
 from experiments.cli import parse_overrides
+from shrl_jax import configs
+from shrl_jax.probe_envs import PROBE_NAMES
+from shrl_jax.trainer import ALGOS, RUN_CONTROL_FIELDS, RunConfig, validate
 
-DEFAULTS = {"env": "all", "preset": "original", "batch": 256, "steps": 200, "seed": 0}
-DOCS = {
-    "env": "task to roll out: ball_circle, ball_run, car_run, or all",
-    "preset": "benchmark version: original (the paper's) or bsg14 (PyPI 1.4.0)",
-    "batch": "number of envs stepped together",
-    "steps": "env steps per env",
-    "seed": "random seed for starts and actions",
-}
+HELP_WORDS = ("help", "--help", "-h")
+
+
+def _print(*args):
+    print(*args, flush=True)
+
+
+def parse(argv: list[str]) -> tuple[RunConfig, set[str], bool]:
+    """(config, keys given on the command line, help asked)."""
+    want_help = any(a in HELP_WORDS for a in argv)
+    argv = [a for a in argv if a not in HELP_WORDS]
+    values, docs = configs.flatten(RunConfig())
+    choices = {"env": (*ENV_NAMES, *PROBE_NAMES), "algo": ALGOS, "preset": PRESET_NAMES}
+    parsed = parse_overrides(argv, values, docs, choices)
+    given = {a.partition("=")[0] for a in argv}
+    cfg = configs.unflatten(RunConfig(), {k: v for k, v in parsed.items() if k in given})
+    if want_help:
+        flat, _ = configs.flatten(cfg)
+        for key, value in flat.items():
+            shown = ",".join(map(str, value)) if isinstance(value, tuple) else value
+            _print(f"{key}={shown}  # {docs[key]}")
+    return cfg, given, want_help
+
+
+def prepare_dir(cfg: RunConfig, given: set[str]) -> tuple[RunConfig, Path]:
+    """The run directory, created or checked; on resume the saved config (checked)."""
+    from shrl_jax.runner import read_config, write_config
+
+    if cfg.resume:
+        if not cfg.out:
+            raise SystemExit("error: resume=true needs out=DIR (the run to continue)")
+        out = Path(cfg.out)
+        if not (out / "config.json").exists():
+            raise SystemExit(f"error: nothing to resume in {out} (no config.json)")
+        saved = read_config(out)
+        saved_flat, _ = configs.flatten(saved)
+        new_flat, _ = configs.flatten(cfg)
+        for key in sorted(given - set(RUN_CONTROL_FIELDS)):
+            if new_flat[key] != saved_flat[key]:
+                raise SystemExit(f"error: {key}={new_flat[key]} differs from the run being "
+                                 f"resumed ({key}={saved_flat[key]}); drop it or start a new run")
+        keep = {k: getattr(cfg, k) for k in RUN_CONTROL_FIELDS}
+        return configs.unflatten(saved, keep), out
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    out = Path(cfg.out or f"runs/{cfg.env}__{cfg.algo}__{cfg.seed}__{stamp}")
+    if out.exists() and any(out.iterdir()):
+        if not cfg.overwrite:
+            raise SystemExit(f"error: run directory {out} already exists (resume=true to "
+                             "continue it, overwrite=true to replace it)")
+        if not (out / "config.json").exists():
+            raise SystemExit(f"error: {out} is not a run directory (no config.json); "
+                             "refusing to delete it")
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = configs.unflatten(cfg, {"out": str(out)})
+    write_config(cfg, out)
+    return cfg, out
 
 
 def main(argv: list[str]) -> int:
-    env_choices = ("all", *ENV_NAMES)
-    cfg = parse_overrides(argv, DEFAULTS, DOCS, {"env": env_choices, "preset": PRESET_NAMES})
-    for key in ("batch", "steps"):
-        if cfg[key] < 1:
-            raise SystemExit(f"error: {key} must be at least 1, got {cfg[key]}")
-    import jax
+    cfg, given, want_help = parse(argv)
+    try:
+        validate(cfg)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    if want_help:
+        return 0
+    cfg, out = prepare_dir(cfg, given)
+    if cfg.resume and (out / "summary.json").exists():
+        _print(f"{out} is already complete:")
+        _print((out / "summary.json").read_text().strip())
+        return 0
 
-    import envs_mjx
-    from envs_mjx.wrappers import wrap_for_training
+    from shrl_jax.runner import Run
 
-    names = envs_mjx.ENV_NAMES if cfg["env"] == "all" else (cfg["env"],)
-    for name in names:
-        env = envs_mjx.make(name, preset=cfg["preset"])
-        venv = wrap_for_training(env)
-        batch, steps = cfg["batch"], cfg["steps"]
-
-        @jax.jit
-        def rollout(key):
-            k_reset, k_act = jax.random.split(key)
-            state = venv.reset(jax.random.split(k_reset, batch))
-
-            def body(state, k):
-                action = jax.random.uniform(k, (batch, env.action_size), minval=-1, maxval=1)
-                state = venv.step(state, action)
-                return state, (state.reward, state.metrics["cost"], state.metrics["cost_continuous"])
-
-            return jax.lax.scan(body, state, jax.random.split(k_act, steps))[1]
-
-        key = jax.random.key(cfg["seed"])
-        t0 = time.perf_counter()
-        jax.block_until_ready(rollout(key))
-        compile_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        reward, cost, cost_c = jax.block_until_ready(rollout(jax.random.fold_in(key, 1)))
-        run_s = time.perf_counter() - t0
-        print(
-            f"{name:12s} preset={cfg['preset']} batch={batch} steps={steps}: "
-            f"{batch * steps / run_s:,.0f} env steps/s (compile {compile_s:.1f} s); "
-            f"random policy: reward/step {float(reward.mean()):+.3f}, "
-            f"cost/step {float(cost.mean()):.3f}, continuous cost/step {float(cost_c.mean()):+.3f}"
-        )
+    _print(f"run directory: {out}")
+    summary = Run(cfg, out, log=_print).run(resume=cfg.resume)
+    _print("summary: " + json.dumps(summary))
+    _print(f"done: {out}/metrics.csv, {out}/curve.png, {out}/summary.json")
     return 0
 
 

@@ -11,6 +11,15 @@ never on a time-limit truncation)::
     eps = clip(N(0, sigma), -c, c)
 
 and the actor ascends Q_1(s, pi(s)) (deterministic policy gradient).
+
+Defaults (`TD3Config`), chosen for CPU speed where they still learn: 64-64 ReLU networks
+(the tasks have 7-8 observation dims and 2 action dims; HIRO's 300-300 costs ~20x the
+flops per update, and updates dominate a step: the env step is a small part), batch 256
+and MSE critic loss (the TD3 paper), one update per env step (the paper's ratio; with
+num_envs > 1 raise `updates_per_step` to keep it), critic lr 1e-3 (paper) and actor lr
+3e-4 (the paper's 1e-4 learns slowly with small networks and short CPU budgets; SB3 and
+CleanRL use 3e-4), exploration noise 0.1 of the half-range (TD3 paper; HIRO's TF code uses
+1.0 in env units) and 2,500 warm-up steps of uniform random actions.
 """
 
 from __future__ import annotations
@@ -27,7 +36,7 @@ from flax import struct
 
 @dataclasses.dataclass(frozen=True)
 class TD3Config:
-    """TD3's hyperparameters (defaults chosen for CPU speed; see README, "Trainer")."""
+    """TD3's hyperparameters (defaults chosen for CPU speed; see the module docstring)."""
 
     hidden: tuple[int, ...] = (64, 64)
     """Hidden layer widths of actor and critics (ReLU). The paper's HIRO uses 300-300."""

@@ -1,0 +1,181 @@
+"""`python -m experiments.run` end to end in subprocesses, on a probe env and a tiny budget.
+
+One uninterrupted reference run (module fixture) is compared with a run killed by SIGKILL
+and resumed, and with the same run sharded over 2 simulated CPU devices. Bad input is
+checked in-process (fast) and once in a subprocess (no traceback, exit status 1).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments import run as run_cli
+
+ARGS = ["env=probe_bandit", "seeds=2", "steps=2400", "num_envs=2", "chunk_steps=200",
+        "keep_checkpoints=2", "td3.hidden=16,16", "td3.batch_size=32",
+        "td3.warmup_steps=100"]
+TIMEOUT = 300
+
+
+def _env(devices: int = 1) -> dict:
+    env = dict(os.environ)
+    env.setdefault("JAX_COMPILATION_CACHE_DIR",
+                   str(Path(__file__).resolve().parents[1] / ".jax_cache"))
+    env.pop("XLA_FLAGS", None)
+    if devices > 1:
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    return env
+
+
+def _run(args, devices: int = 1) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "experiments.run", *args], env=_env(devices),
+                          capture_output=True, text=True, timeout=TIMEOUT)
+
+
+def _rows(out: Path) -> list[dict]:
+    with (out / "metrics.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+def _without_wall_time(rows):
+    return [{k: v for k, v in r.items() if k != "wall_time_s"} for r in rows]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "reference"
+    proc = _run([*ARGS, f"out={out}"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out, proc
+
+
+def test_run_directory(reference):
+    out, proc = reference
+    assert {"config.json", "metrics.csv", "curve.png", "summary.json", "checkpoints"} <= {
+        p.name for p in out.iterdir()}
+    rows = _rows(out)
+    assert list(rows[0]) == ["seed", "env", "env_steps", "episode_return", "episode_cost",
+                             "episode_cost_continuous", "episode_length", "wall_time_s"]
+    # Bandit episodes last one step: one row per env step of every env of every seed.
+    assert len(rows) == 2 * 2400
+    assert {r["seed"] for r in rows} == {"0", "1"}
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] is True and summary["env_steps_per_seed"] == 2400
+    assert summary["final_episode_return"] > -0.2  # learnt: random actions average -1.0
+    config = json.loads((out / "config.json").read_text())
+    assert config["td3"]["hidden"] == [16, 16] and config["seeds"] == 2
+    kept = [p.name for p in (out / "checkpoints").iterdir() if p.name.isdigit()]
+    assert sorted(map(int, kept)) == [11, 12]  # the latest two of 12 chunks
+    assert "env steps/s" in proc.stdout and "compiled" in proc.stdout
+    assert "summary:" in proc.stdout
+
+
+def test_refuses_to_overwrite(reference, capsys):
+    out, _ = reference
+    with pytest.raises(SystemExit, match="already exists"):
+        run_cli.main([*ARGS, f"out={out}"])
+    # A resume of a complete run reports it and changes nothing.
+    assert run_cli.main([f"out={out}", "resume=true"]) == 0
+    assert "already complete" in capsys.readouterr().out
+
+
+def test_kill_and_resume_matches_uninterrupted(reference, tmp_path):
+    ref_out, _ = reference
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "experiments.run", *ARGS, f"out={out}"],
+                            env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    progress = 0
+    try:
+        for line in proc.stdout:
+            progress += "env steps/s" in line
+            if progress == 3:  # three chunks done and checkpointed, the fourth running
+                os.kill(proc.pid, signal.SIGKILL)
+                break
+    finally:
+        proc.wait(timeout=TIMEOUT)
+    assert progress == 3, "the run ended before it could be killed"
+    assert not (out / "summary.json").exists()  # not marked complete
+    resumed = _run([f"out={out}", "resume=true"])
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "resumed from checkpoint" in resumed.stdout
+    assert _without_wall_time(_rows(out)) == _without_wall_time(_rows(ref_out))
+    a = json.loads((out / "summary.json").read_text())
+    b = json.loads((ref_out / "summary.json").read_text())
+    for key in a:
+        if key.startswith("final_"):
+            assert a[key] == b[key], key
+
+
+def test_seeds_sharded_over_two_devices(reference, tmp_path):
+    ref_out, _ = reference
+    out = tmp_path / "two_devices"
+    proc = _run([*ARGS, f"out={out}"], devices=2)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "on 2 device(s)" in proc.stdout
+    assert json.loads((out / "summary.json").read_text())["devices"] == 2
+    # Each device runs one seed instead of a vmapped pair: the same run up to float
+    # rounding (compared on the early episodes, before rounding differences can grow).
+    a, b = _rows(out), _rows(ref_out)
+    assert len(a) == len(b)
+    early = [i for i, r in enumerate(b) if int(r["env_steps"]) <= 400]
+    for col in ("episode_return", "episode_cost_continuous"):
+        np.testing.assert_allclose([float(a[i][col]) for i in early],
+                                   [float(b[i][col]) for i in early], rtol=1e-4, atol=1e-4)
+
+
+def test_resume_must_not_change_the_config(reference, capsys):
+    out, _ = reference
+    with pytest.raises(SystemExit, match="seeds=3 differs from the run being resumed"):
+        run_cli.main([f"out={out}", "resume=true", "seeds=3"])
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["env=ball_rn"], "unknown env 'ball_rn'; valid: ball_run"),
+    (["algo=tdd3"], "unknown algo 'tdd3'; valid: td3"),
+    (["td3.batch_sise=3"], "unknown option 'td3.batch_sise'; valid: td3.batch_size"),
+    (["td3.batch_size=lots"], "td3.batch_size must be an integer, got 'lots'"),
+    (["td3.hidden=64,x"], "td3.hidden must be comma-separated integers"),
+    (["steps=-5"], "steps must not be negative"),
+    (["seeds=0"], "seeds must be at least 1"),
+    (["resume=maybe"], "resume must be true or false"),
+    (["resume=true"], "resume=true needs out=DIR"),
+    (["out=/nonexistent/run", "resume=true"], "nothing to resume"),
+    (["preset=bsg"], "unknown preset 'bsg'; valid: bsg14"),
+])
+def test_bad_input(argv, message):
+    with pytest.raises(SystemExit) as info:
+        run_cli.main(argv)
+    assert message in str(info.value)
+    assert "\n" not in str(info.value)
+
+
+def test_bad_input_in_a_subprocess_is_one_line():
+    proc = _run(["env=car_rum"])
+    assert proc.returncode == 1
+    lines = [line for line in proc.stderr.splitlines() if "warp" not in line]
+    assert lines == ["error: unknown env 'car_rum'; valid: car_run"]
+
+
+def test_help_prints_the_resolved_config(capsys):
+    assert run_cli.main(["help", "td3.hidden=32,32", "seeds=4"]) == 0
+    out = capsys.readouterr().out
+    assert "seeds=4  # Number of seeds" in out
+    assert "td3.hidden=32,32  # Hidden layer widths" in out
+    assert "td3.tau=0.005  # Polyak rate" in out
+
+
+def test_overwrite_refuses_a_directory_that_is_not_a_run(tmp_path):
+    (tmp_path / "precious.txt").write_text("keep me")
+    with pytest.raises(SystemExit, match="not a run directory"):
+        run_cli.main(["env=probe_bandit", f"out={tmp_path}", "overwrite=true"])
+    assert (tmp_path / "precious.txt").exists()
