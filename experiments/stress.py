@@ -1,9 +1,11 @@
 """Stress test for XLA CPU hangs: many short vmapped MJX rollouts, each in a fresh process.
 
-    python -m experiments.stress [runs=200] [pin=true] [parallel=2] [task=ball_run] [batch=256]
+    python -m experiments.stress [runs=20] [reps=10] [pin=true] [parallel=2] [task=ball_run]
 
-Each run is a new Python process that compiles (from the persistent cache) and runs a batched
-rollout under the watchdog (shrl_jax.watchdog). `pin=true` is the project's default set-up:
+Each run is a new Python process that compiles (from the persistent cache) and executes a
+batched rollout `reps` times, each execution under the watchdog (shrl_jax.watchdog); the
+figure is hangs per runs x reps executions. (Tracing MJX costs ~20 s per process here, so
+fresh processes for every execution would make 200 executions take over an hour.) `pin=true` is the project's default set-up:
 every process pinned to one core, `parallel` of them side by side (one per core). `pin=false`
 runs them unpinned, for comparison. Reports runs, hangs (watchdog or timeout), errors.
 """
@@ -17,20 +19,22 @@ import time
 
 from experiments.cli import parse_overrides
 
-DEFAULTS = {"runs": 200, "pin": True, "parallel": 2, "task": "ball_run", "batch": 256,
-            "steps": 200, "timeout": 180}
+DEFAULTS = {"runs": 20, "reps": 10, "pin": True, "parallel": 2, "task": "ball_run", "batch": 256,
+            "steps": 200, "timeout": 900, "record": False}
 DOCS = {
     "runs": "number of fresh processes to run",
+    "reps": "rollout executions per process, each under the watchdog",
     "pin": "pin each process to one core (the project's default set-up)",
     "parallel": "processes side by side",
     "task": "env to roll out",
     "batch": "envs per rollout",
-    "steps": "env steps per rollout (x 3 rollouts per process)",
+    "steps": "env steps per rollout execution",
     "timeout": "seconds after which a process counts as hung",
+    "record": "write the result into BENCHMARKS.md",
 }
 
 
-def _once(task: str, batch: int, steps: int) -> None:
+def _once(task: str, batch: int, steps: int, reps: int) -> None:
     import jax
 
     import envs_mjx
@@ -48,17 +52,24 @@ def _once(task: str, batch: int, steps: int) -> None:
 
         return jax.lax.scan(body, state, jax.random.split(key, steps))
 
-    dog = Watchdog(first_deadline_s=150, factor=20, min_deadline_s=30)
-    state = venv.reset(jax.random.split(jax.random.key(os.getpid()), batch))
-    for i in range(3):
+    # Compilation (slow on a busy machine) is guarded apart from execution, so that only a
+    # stalled execution counts as a hang.
+    dog = Watchdog(first_deadline_s=60, factor=20, min_deadline_s=30)
+    with dog.guard("reset", deadline_s=600):
+        state = jax.block_until_ready(
+            jax.jit(venv.reset)(jax.random.split(jax.random.key(os.getpid()), batch))
+        )
+    with dog.guard("compile", deadline_s=600):
+        compiled = rollout.lower(state, jax.random.key(0)).compile()
+    for i in range(reps):
         with dog.guard(f"rollout {i}"):
-            state, r = rollout(state, jax.random.key(i))
+            state, r = compiled(state, jax.random.key(i))
             jax.block_until_ready(r)
 
 
 def main(argv: list[str]) -> int:
     if argv[:1] == ["_once"]:
-        _once(argv[1], int(argv[2]), int(argv[3]))
+        _once(argv[1], int(argv[2]), int(argv[3]), int(argv[4]))
         return 0
     cfg = parse_overrides(argv, DEFAULTS, DOCS)
     cores = sorted(os.sched_getaffinity(0))
@@ -69,7 +80,7 @@ def main(argv: list[str]) -> int:
     while started < cfg["runs"] or running:
         while started < cfg["runs"] and len(running) < cfg["parallel"]:
             cmd = [sys.executable, "-m", "experiments.stress", "_once", cfg["task"],
-                   str(cfg["batch"]), str(cfg["steps"])]
+                   str(cfg["batch"]), str(cfg["steps"]), str(cfg["reps"])]
             if cfg["pin"]:
                 cmd = ["taskset", "-c", str(cores[started % len(cores)]), *cmd]
             running.append((subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL,
@@ -91,9 +102,17 @@ def main(argv: list[str]) -> int:
                     print(proc.stderr.read()[-2000:], file=sys.stderr)
                 running.remove((proc, start))
     elapsed = time.time() - t0
-    print(f"stress: {cfg['runs']} runs of {cfg['task']} batch {cfg['batch']} "
-          f"(pin={cfg['pin']}, parallel={cfg['parallel']}): {counts['ok']} ok, "
-          f"{counts['hang']} hangs, {counts['error']} errors in {elapsed:.0f} s")
+    line = (f"{cfg['runs']} processes x {cfg['reps']} executions of a {cfg['task']} rollout "
+            f"(batch {cfg['batch']}, {cfg['steps']} steps; pin={cfg['pin']}, "
+            f"parallel={cfg['parallel']}): {counts['ok']} processes ok, {counts['hang']} hung, "
+            f"{counts['error']} failed, in {elapsed:.0f} s")
+    print("stress: " + line)
+    if cfg["record"]:
+        from experiments.bench import machine_stamp, write_section
+
+        args = " ".join(argv)
+        write_section("stress", f"### Hang stress test\n\nCommand: `python -m experiments.stress "
+                      f"{args}`\n\nMachine: {machine_stamp()}\n\nResult: {line}\n")
     return 0 if counts["hang"] == 0 and counts["error"] == 0 else 1
 
 

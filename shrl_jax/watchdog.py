@@ -47,8 +47,9 @@ class Watchdog:
         os._exit(HANG_EXIT_CODE)
 
     @contextlib.contextmanager
-    def guard(self, what: str):
-        deadline = self.deadline_s
+    def guard(self, what: str, deadline_s: float | None = None):
+        """Guards the body; `deadline_s` overrides the adaptive deadline (e.g. for a compile)."""
+        deadline = self.deadline_s if deadline_s is None else deadline_s
         done = threading.Event()
         start = time.monotonic()
 
@@ -62,4 +63,5 @@ class Watchdog:
             yield
         finally:
             done.set()
-            self.durations.append(time.monotonic() - start)
+            if deadline_s is None:
+                self.durations.append(time.monotonic() - start)
