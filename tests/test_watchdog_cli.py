@@ -1,0 +1,81 @@
+"""The hang watchdog, the pinned launcher and the shared key=value parser (no JAX needed)."""
+
+import subprocess
+import sys
+import time
+
+import pytest
+
+from experiments.cli import parse_overrides
+from experiments.launch import pinned_command
+from shrl_jax.watchdog import HANG_EXIT_CODE, Watchdog
+
+
+def test_watchdog_fires_on_a_stall_and_not_on_fast_work():
+    fired = []
+    dog = Watchdog(first_deadline_s=0.2, factor=3, min_deadline_s=0.2,
+                   on_hang=lambda what, waited: fired.append((what, waited)))
+    with dog.guard("fast"):
+        pass
+    assert fired == []
+    with dog.guard("stalled"):
+        time.sleep(0.6)
+    assert fired and fired[0][0] == "stalled" and fired[0][1] >= 0.2
+
+
+def test_watchdog_deadline_adapts_to_past_calls():
+    dog = Watchdog(first_deadline_s=100, factor=10, min_deadline_s=1)
+    assert dog.deadline_s == 100
+    dog.durations = [0.5, 0.3]
+    assert dog.deadline_s == pytest.approx(5.0)
+    dog.durations = [0.01]
+    assert dog.deadline_s == 1  # never below the floor
+
+
+def test_watchdog_ends_a_hung_process_with_its_exit_code():
+    code = (
+        "import time\nfrom shrl_jax.watchdog import Watchdog\n"
+        "dog = Watchdog(first_deadline_s=0.3)\n"
+        "with dog.guard('sleeping chunk'):\n    time.sleep(30)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == HANG_EXIT_CODE
+    assert "sleeping chunk" in out.stderr
+
+
+def test_launcher_pins_to_one_core(monkeypatch):
+    monkeypatch.delenv("SHRL_NO_PIN", raising=False)
+    cmd = pinned_command(["python", "-V"], None)
+    assert cmd[:2] == ["taskset", "-c"] and cmd[2].isdigit() and cmd[3:] == ["python", "-V"]
+    monkeypatch.setenv("SHRL_NO_PIN", "1")
+    assert pinned_command(["python", "-V"], None) == ["python", "-V"]
+
+
+DEFAULTS = {"env": "ball_run", "steps": 100, "lr": 0.001, "resume": False}
+DOCS = {k: k for k in DEFAULTS}
+
+
+def test_parser_types_and_choices():
+    cfg = parse_overrides(["steps=5", "lr=3e-4", "resume=true"], DEFAULTS, DOCS)
+    assert cfg == {"env": "ball_run", "steps": 5, "lr": 3e-4, "resume": True}
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["stpes=5"], "unknown option 'stpes'; valid: steps"),
+    (["steps=five"], "steps must be an integer, got 'five'"),
+    (["steps=-1"], "steps must not be negative, got -1"),
+    (["resume=maybe"], "resume must be true or false"),
+    (["env=ball_rn"], "unknown env 'ball_rn'; valid: ball_run"),
+    (["steps"], "expected key=value"),
+])
+def test_parser_errors_are_one_line(argv, message):
+    with pytest.raises(SystemExit) as err:
+        parse_overrides(argv, DEFAULTS, DOCS, {"env": ("ball_run", "car_run")})
+    assert message in str(err.value) and "\n" not in str(err.value)
+
+
+def test_run_cli_bad_input_exits_nonzero_without_traceback():
+    out = subprocess.run([sys.executable, "-m", "experiments.run", "env=ball_walk"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode != 0
+    assert "unknown env 'ball_walk'" in out.stderr and "Traceback" not in out.stderr
