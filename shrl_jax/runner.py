@@ -55,6 +55,14 @@ def seed_mesh(num_seeds: int) -> jax.sharding.Mesh:
                          devices=devices[:n])
 
 
+def sharded_chunk(trainer, mesh: jax.sharding.Mesh):
+    """trainer.chunk jitted with its seed axis split over `mesh` (no cross-device traffic)."""
+    return jax.jit(
+        jax.shard_map(trainer.chunk, mesh=mesh, in_specs=(P("seed"), P()),
+                      out_specs=(P("seed"), P("seed")), check_vma=False),
+        donate_argnums=0)
+
+
 def _key_to_data(tree):
     return jax.tree.map(
         lambda x: jax.random.key_data(x)
@@ -192,11 +200,7 @@ class Run:
             options=ocp.CheckpointManagerOptions(max_to_keep=cfg.keep_checkpoints,
                                                  enable_async_checkpointing=False),
         )
-        self._chunk = jax.jit(
-            jax.shard_map(self.trainer.chunk, mesh=self.mesh,
-                          in_specs=(P("seed"), P()), out_specs=(P("seed"), P("seed")),
-                          check_vma=False),
-            donate_argnums=0)
+        self._chunk = sharded_chunk(self.trainer, self.mesh)
         self._init = jax.jit(jax.vmap(self.trainer.init), out_shardings=self.sharding)
 
     # state ----------------------------------------------------------------------------
