@@ -112,6 +112,8 @@ class CarAgent:
     #: The reference draws every motor joint angle from U(-0.1, 0.1) rad at reset.
     joint_noise: float = 0.1
     speed_limit: float = 1.5
+    #: At 1/30 s the car runs 2x faster but drifts 5-7% slow on the straight-line probes
+    #: (measured against tests/data), and the presets must share one physics: 1/60 s.
     max_timestep: float = 1.0 / 60.0
     observation_size: int = 7
 
