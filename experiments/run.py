@@ -40,7 +40,9 @@ def parse(argv: list[str]) -> tuple[RunConfig, set[str], bool]:
     choices = {"env": (*ENV_NAMES, *PROBE_NAMES), "algo": ALGOS, "preset": PRESET_NAMES}
     parsed = parse_overrides(argv, values, docs, choices)
     given = {a.partition("=")[0] for a in argv}
-    cfg = configs.unflatten(RunConfig(), {k: v for k, v in parsed.items() if k in given})
+    cfg = configs.unflatten(
+        RunConfig(), {k: v for k, v in parsed.items() if k in given}
+    )
     if want_help:
         flat, _ = configs.flatten(cfg)
         for key, value in flat.items():
@@ -64,19 +66,25 @@ def prepare_dir(cfg: RunConfig, given: set[str]) -> tuple[RunConfig, Path]:
         new_flat, _ = configs.flatten(cfg)
         for key in sorted(given - set(RUN_CONTROL_FIELDS)):
             if new_flat[key] != saved_flat[key]:
-                raise SystemExit(f"error: {key}={new_flat[key]} differs from the run being "
-                                 f"resumed ({key}={saved_flat[key]}); drop it or start a new run")
+                raise SystemExit(
+                    f"error: {key}={new_flat[key]} differs from the run being "
+                    f"resumed ({key}={saved_flat[key]}); drop it or start a new run"
+                )
         keep = {k: getattr(cfg, k) for k in RUN_CONTROL_FIELDS}
         return configs.unflatten(saved, keep), out
     stamp = time.strftime("%Y%m%d-%H%M%S")
     out = Path(cfg.out or f"runs/{cfg.env}__{cfg.algo}__{cfg.seed}__{stamp}")
     if out.exists() and any(out.iterdir()):
         if not cfg.overwrite:
-            raise SystemExit(f"error: run directory {out} already exists (resume=true to "
-                             "continue it, overwrite=true to replace it)")
+            raise SystemExit(
+                f"error: run directory {out} already exists (resume=true to "
+                "continue it, overwrite=true to replace it)"
+            )
         if not (out / "config.json").exists():
-            raise SystemExit(f"error: {out} is not a run directory (no config.json); "
-                             "refusing to delete it")
+            raise SystemExit(
+                f"error: {out} is not a run directory (no config.json); "
+                "refusing to delete it"
+            )
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = configs.unflatten(cfg, {"out": str(out)})

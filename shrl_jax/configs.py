@@ -30,8 +30,11 @@ def field_docs(cls) -> dict[str, str]:
         for node, nxt in zip(body, body[1:] + [None]):
             if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
                 doc = ""
-                if (isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
-                        and isinstance(nxt.value.value, str)):
+                if (
+                    isinstance(nxt, ast.Expr)
+                    and isinstance(nxt.value, ast.Constant)
+                    and isinstance(nxt.value.value, str)
+                ):
                     doc = " ".join(nxt.value.value.split())
                 docs[node.target.id] = doc
     return docs
@@ -60,8 +63,11 @@ def unflatten(cfg, values: dict):
     for f in dataclasses.fields(cfg):
         value = getattr(cfg, f.name)
         if dataclasses.is_dataclass(value):
-            sub = {k[len(f.name) + 1:]: v for k, v in values.items()
-                   if k.startswith(f.name + ".")}
+            sub = {
+                k[len(f.name) + 1 :]: v
+                for k, v in values.items()
+                if k.startswith(f.name + ".")
+            }
             if sub:
                 changes[f.name] = unflatten(value, sub)
         elif f.name in values:
@@ -83,8 +89,11 @@ def from_dict(cls, data: dict):
         value = data[f.name]
         default = cls.__dataclass_fields__[f.name].default
         factory = cls.__dataclass_fields__[f.name].default_factory
-        template = default if default is not dataclasses.MISSING else (
-            factory() if factory is not dataclasses.MISSING else None)
+        template = (
+            default
+            if default is not dataclasses.MISSING
+            else (factory() if factory is not dataclasses.MISSING else None)
+        )
         if dataclasses.is_dataclass(template):
             value = from_dict(type(template), value)
         elif isinstance(value, list):

@@ -62,11 +62,14 @@ class ProbeEnv(Env):
             reward = jnp.ones(())
             done = jnp.zeros(())
         constraints = jnp.stack([action[0], -action[0]])
-        metrics = {"cost": (action[0] > 0.5).astype(jnp.float32),
-                   "cost_continuous": jnp.max(constraints)}
+        metrics = {
+            "cost": (action[0] > 0.5).astype(jnp.float32),
+            "cost_continuous": jnp.max(constraints),
+        }
         info = {**state.info, "probe_key": key_next, "constraints": constraints}
-        return state.replace(obs=self._obs(key_obs), reward=reward, done=done,
-                             metrics=metrics, info=info)
+        return state.replace(
+            obs=self._obs(key_obs), reward=reward, done=done, metrics=metrics, info=info
+        )
 
 
 PROBE_KINDS = ("bandit", "constant")

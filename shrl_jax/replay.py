@@ -32,9 +32,12 @@ def init(example: Any, capacity: int) -> ReplayState:
     """An empty buffer for transitions shaped like `example` (one transition, no batch axis)."""
     if capacity < 1:
         raise ValueError(f"replay capacity must be >= 1, got {capacity}")
-    data = jax.tree.map(lambda x: jnp.zeros((capacity,) + jnp.shape(x), jnp.asarray(x).dtype),
-                        example)
-    return ReplayState(data=data, pos=jnp.zeros((), jnp.int32), size=jnp.zeros((), jnp.int32))
+    data = jax.tree.map(
+        lambda x: jnp.zeros((capacity,) + jnp.shape(x), jnp.asarray(x).dtype), example
+    )
+    return ReplayState(
+        data=data, pos=jnp.zeros((), jnp.int32), size=jnp.zeros((), jnp.int32)
+    )
 
 
 def add(state: ReplayState, batch: Any) -> ReplayState:
@@ -43,8 +46,9 @@ def add(state: ReplayState, batch: Any) -> ReplayState:
     cap = state.capacity
     idx = (state.pos + jnp.arange(n, dtype=jnp.int32)) % cap
     data = jax.tree.map(lambda buf, x: buf.at[idx].set(x), state.data, batch)
-    return ReplayState(data=data, pos=(state.pos + n) % cap,
-                       size=jnp.minimum(state.size + n, cap))
+    return ReplayState(
+        data=data, pos=(state.pos + n) % cap, size=jnp.minimum(state.size + n, cap)
+    )
 
 
 def sample(state: ReplayState, key: jax.Array, batch_size: int) -> Any:

@@ -38,8 +38,16 @@ from shrl_jax import configs
 from shrl_jax.trainer import RunConfig, make_env, make_train, seed_keys
 from shrl_jax.watchdog import Watchdog
 
-CSV_COLUMNS = ("seed", "env", "env_steps", "episode_return", "episode_cost",
-               "episode_cost_continuous", "episode_length", "wall_time_s")
+CSV_COLUMNS = (
+    "seed",
+    "env",
+    "env_steps",
+    "episode_return",
+    "episode_cost",
+    "episode_cost_continuous",
+    "episode_length",
+    "wall_time_s",
+)
 SUMMARY_LAST_EPISODES = 10
 
 
@@ -51,41 +59,63 @@ def seed_mesh(num_seeds: int) -> jax.sharding.Mesh:
     """A 1-d mesh over the most devices that divide the seeds evenly."""
     devices = jax.devices()
     n = max(d for d in range(1, len(devices) + 1) if num_seeds % d == 0)
-    return jax.make_mesh((n,), ("seed",), (jax.sharding.AxisType.Auto,),
-                         devices=devices[:n])
+    return jax.make_mesh(
+        (n,), ("seed",), (jax.sharding.AxisType.Auto,), devices=devices[:n]
+    )
 
 
 def sharded_chunk(trainer, mesh: jax.sharding.Mesh):
     """trainer.chunk jitted with its seed axis split over `mesh` (no cross-device traffic)."""
     return jax.jit(
-        jax.shard_map(trainer.chunk, mesh=mesh, in_specs=(P("seed"), P()),
-                      out_specs=(P("seed"), P("seed")), check_vma=False),
-        donate_argnums=0)
+        jax.shard_map(
+            trainer.chunk,
+            mesh=mesh,
+            in_specs=(P("seed"), P()),
+            out_specs=(P("seed"), P("seed")),
+            check_vma=False,
+        ),
+        donate_argnums=0,
+    )
 
 
 def _key_to_data(tree):
     return jax.tree.map(
-        lambda x: jax.random.key_data(x)
-        if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x, tree)
+        lambda x: (
+            jax.random.key_data(x)
+            if jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
+            else x
+        ),
+        tree,
+    )
 
 
 def _data_to_key(tree, template):
     return jax.tree.map(
-        lambda x, t: jax.random.wrap_key_data(x)
-        if jnp.issubdtype(t.dtype, jax.dtypes.prng_key) else x, tree, template)
+        lambda x, t: (
+            jax.random.wrap_key_data(x)
+            if jnp.issubdtype(t.dtype, jax.dtypes.prng_key)
+            else x
+        ),
+        tree,
+        template,
+    )
 
 
 def _fmt(v: float) -> str:
     return f"{float(v):.9g}"
 
 
-def episode_rows(metrics: dict, cfg: RunConfig, t0: int, chunk_start_s: float,
-                 chunk_s: float) -> list[list]:
+def episode_rows(
+    metrics: dict, cfg: RunConfig, t0: int, chunk_start_s: float, chunk_s: float
+) -> list[list]:
     """Rows of metrics.csv for the episodes that ended in a chunk (metrics [seed, step, env])."""
     done = np.asarray(metrics["episode/done"])
     rows = []
     n_steps = done.shape[1]
-    ret, cost = np.asarray(metrics["episode/return"]), np.asarray(metrics["episode/cost"])
+    ret, cost = (
+        np.asarray(metrics["episode/return"]),
+        np.asarray(metrics["episode/cost"]),
+    )
     cost_c = np.asarray(metrics["episode/cost_continuous"])
     length = np.asarray(metrics["episode/length"])
     for step in range(n_steps):
@@ -95,9 +125,18 @@ def episode_rows(metrics: dict, cfg: RunConfig, t0: int, chunk_start_s: float,
         env_steps = (t0 + step + 1) * cfg.num_envs
         wall = chunk_start_s + chunk_s * (step + 1) / n_steps
         for s, e in zip(seeds, envs):
-            rows.append([cfg.seed + int(s), int(e), env_steps, _fmt(ret[s, step, e]),
-                         _fmt(cost[s, step, e]), _fmt(cost_c[s, step, e]),
-                         int(length[s, step, e]), f"{wall:.3f}"])
+            rows.append(
+                [
+                    cfg.seed + int(s),
+                    int(e),
+                    env_steps,
+                    _fmt(ret[s, step, e]),
+                    _fmt(cost[s, step, e]),
+                    _fmt(cost_c[s, step, e]),
+                    int(length[s, step, e]),
+                    f"{wall:.3f}",
+                ]
+            )
     return rows
 
 
@@ -147,7 +186,7 @@ def summarize(m: dict[str, np.ndarray], last: int = SUMMARY_LAST_EPISODES) -> di
         per_seed = np.array(per_seed)
         out[f"final_{col}"] = float(per_seed.mean()) if len(per_seed) else float("nan")
         out[f"final_{col}_ci95"] = _ci95(per_seed)
-    out["episodes"] = int(len(m["seed"]))
+    out["episodes"] = len(m["seed"])
     return out
 
 
@@ -161,12 +200,19 @@ def plot_curve(m: dict[str, np.ndarray], path: Path, title: str) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     steps = np.unique(m["env_steps"])
     seeds = np.unique(m["seed"])
-    for ax, col, label in zip(axes, ("episode_return", "episode_cost"), ("return", "cost")):
+    for ax, col, label in zip(
+        axes, ("episode_return", "episode_cost"), ("return", "cost")
+    ):
         mean, lo, hi = [], [], []
         for st in steps:
             at = m["env_steps"] == st
-            per_seed = np.array([m[col][at & (m["seed"] == s)].mean() for s in seeds
-                                 if np.any(at & (m["seed"] == s))])
+            per_seed = np.array(
+                [
+                    m[col][at & (m["seed"] == s)].mean()
+                    for s in seeds
+                    if np.any(at & (m["seed"] == s))
+                ]
+            )
             mu, ci = per_seed.mean(), _ci95(per_seed)
             mean.append(mu)
             lo.append(mu - ci)
@@ -185,8 +231,14 @@ def plot_curve(m: dict[str, np.ndarray], path: Path, title: str) -> None:
 class Run:
     """A resumable training run of `cfg` in `out_dir` (which the caller has prepared)."""
 
-    def __init__(self, cfg: RunConfig, out_dir: Path, env=None, log=print,
-                 watchdog: Watchdog | None = None):
+    def __init__(
+        self,
+        cfg: RunConfig,
+        out_dir: Path,
+        env=None,
+        log=print,
+        watchdog: Watchdog | None = None,
+    ):
         import orbax.checkpoint as ocp
 
         self.cfg, self.out, self.log = cfg, Path(out_dir), log
@@ -197,8 +249,9 @@ class Run:
         self.dog = watchdog or Watchdog()
         self.ckpt = ocp.CheckpointManager(
             (self.out / "checkpoints").absolute(),
-            options=ocp.CheckpointManagerOptions(max_to_keep=cfg.keep_checkpoints,
-                                                 enable_async_checkpointing=False),
+            options=ocp.CheckpointManagerOptions(
+                max_to_keep=cfg.keep_checkpoints, enable_async_checkpointing=False
+            ),
         )
         self._chunk = sharded_chunk(self.trainer, self.mesh)
         self._init = jax.jit(jax.vmap(self.trainer.init), out_shardings=self.sharding)
@@ -214,16 +267,30 @@ class Run:
         step = self.ckpt.latest_step()
         template = self._abstract(keys)
         leaves, treedef = jax.tree.flatten(jax.eval_shape(_key_to_data, template))
-        target = {f"leaf_{i}": jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=self.sharding)
-                  for i, x in enumerate(leaves) if x.size}
+        target = {
+            f"leaf_{i}": jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=self.sharding)
+            for i, x in enumerate(leaves)
+            if x.size
+        }
         replicated = NamedSharding(self.mesh, P())
-        scalar = lambda dt: jax.ShapeDtypeStruct((), dt, sharding=replicated)  # noqa: E731
-        restored = self.ckpt.restore(step, args=ocp.args.StandardRestore(
-            {"state": target, "t": scalar(jnp.int32), "train_s": scalar(jnp.float32)}))
+        scalar = lambda dt: jax.ShapeDtypeStruct((), dt, sharding=replicated)
+        restored = self.ckpt.restore(
+            step,
+            args=ocp.args.StandardRestore(
+                {
+                    "state": target,
+                    "t": scalar(jnp.int32),
+                    "train_s": scalar(jnp.float32),
+                }
+            ),
+        )
         # orbax cannot store zero-size arrays (e.g. MJX's empty actuator fields): rebuilt.
-        filled = [restored["state"][f"leaf_{i}"] if x.size else
-                  jax.device_put(jnp.zeros(x.shape, x.dtype), self.sharding)
-                  for i, x in enumerate(leaves)]
+        filled = [
+            restored["state"][f"leaf_{i}"]
+            if x.size
+            else jax.device_put(jnp.zeros(x.shape, x.dtype), self.sharding)
+            for i, x in enumerate(leaves)
+        ]
         state = _data_to_key(jax.tree.unflatten(treedef, filled), template)
         return state, int(restored["t"]), float(restored["train_s"])
 
@@ -231,8 +298,11 @@ class Run:
         import orbax.checkpoint as ocp
 
         leaves = jax.tree.leaves(_key_to_data(state))
-        tree = {"state": {f"leaf_{i}": x for i, x in enumerate(leaves) if x.size},
-                "t": jnp.asarray(t, jnp.int32), "train_s": jnp.asarray(train_s, jnp.float32)}
+        tree = {
+            "state": {f"leaf_{i}": x for i, x in enumerate(leaves) if x.size},
+            "t": jnp.asarray(t, jnp.int32),
+            "train_s": jnp.asarray(train_s, jnp.float32),
+        }
         self.ckpt.save(index, args=ocp.args.StandardSave(tree))
         self.ckpt.wait_until_finished()
 
@@ -246,8 +316,10 @@ class Run:
             state, t, train_s = self._restore(keys)
             if is_writer():
                 _truncate_metrics(metrics_path, t * cfg.num_envs)
-            self.log(f"resumed from checkpoint {self.ckpt.latest_step()} at "
-                     f"{t * cfg.num_envs:,} env steps per seed")
+            self.log(
+                f"resumed from checkpoint {self.ckpt.latest_step()} at "
+                f"{t * cfg.num_envs:,} env steps per seed"
+            )
         else:
             state = self._init(keys)
             t, train_s = 0, 0.0
@@ -255,17 +327,24 @@ class Run:
                 _atomic_write(metrics_path, ",".join(CSV_COLUMNS) + "\n")
 
         t_compile = time.perf_counter()
-        with self.dog.guard(f"compile {cfg.algo} {cfg.env}"):
+        # A compile has its own bound and does not feed the chunks' adaptive deadline.
+        with self.dog.guard(
+            f"compile {cfg.algo} {cfg.env}", deadline_s=self.dog.first_deadline_s
+        ):
             compiled = self._chunk.lower(state, jnp.int32(t)).compile()
         compile_s = time.perf_counter() - t_compile
-        self.log(f"compiled the {n_chunk}-step chunk for {cfg.seeds} seed(s) on "
-                 f"{self.mesh.devices.size} device(s) in {compile_s:.1f} s")
+        self.log(
+            f"compiled the {n_chunk}-step chunk for {cfg.seeds} seed(s) on "
+            f"{self.mesh.devices.size} device(s) in {compile_s:.1f} s"
+        )
 
         recent: list[list] = []
         while t < cfg.iterations:
             index = t // n_chunk
             start = time.perf_counter()
-            with self.dog.guard(f"chunk {index + 1}/{cfg.num_chunks} of {cfg.algo} {cfg.env}"):
+            with self.dog.guard(
+                f"chunk {index + 1}/{cfg.num_chunks} of {cfg.algo} {cfg.env}"
+            ):
                 state, metrics = compiled(state, jnp.int32(t))
                 metrics = jax.block_until_ready(metrics)
             chunk_s = time.perf_counter() - start
@@ -280,7 +359,7 @@ class Run:
             t += done_steps
             train_s += chunk_s
             self._save(index + 1, state, t, train_s)
-            recent = (recent + rows)[-max(1, cfg.seeds * cfg.num_envs * 2):]
+            recent = (recent + rows)[-max(1, cfg.seeds * cfg.num_envs * 2) :]
             self._progress(metrics, t, chunk_s, done_steps, recent)
 
         self.ckpt.close()
@@ -296,8 +375,9 @@ class Run:
     def _progress(self, metrics, t, chunk_s, done_steps, recent):
         cfg = self.cfg
         sps = cfg.seeds * cfg.num_envs * done_steps / max(chunk_s, 1e-9)
-        parts = [f"[{cfg.algo} {cfg.env}] {t * cfg.num_envs:,}/{cfg.steps:,} env steps per "
-                 f"seed x{cfg.seeds}", f"{sps:,.0f} env steps/s ({sps / cfg.seeds:,.0f} per seed)"]
+        where = f"{t * cfg.num_envs:,}/{cfg.steps:,} env steps per seed x{cfg.seeds}"
+        speed = f"{sps:,.0f} env steps/s ({sps / cfg.seeds:,.0f} per seed)"
+        parts = [f"[{cfg.algo} {cfg.env}] {where}", speed]
         if recent:
             r = np.array([[float(x[3]), float(x[4])] for x in recent])
             parts.append(f"return {r[:, 0].mean():+.2f} cost {r[:, 1].mean():.2f}")
@@ -309,27 +389,40 @@ class Run:
     def _finish(self, compile_s: float, train_s: float) -> dict:
         cfg = self.cfg
         total = cfg.seeds * cfg.iterations * cfg.num_envs
-        summary = {"env": cfg.env, "algo": cfg.algo, "preset": cfg.preset,
-                   "seeds": list(range(cfg.seed, cfg.seed + cfg.seeds)),
-                   "env_steps_per_seed": cfg.iterations * cfg.num_envs,
-                   "compile_s": round(compile_s, 2), "train_s": round(train_s, 2),
-                   "env_steps_per_s": round(total / max(train_s, 1e-9), 1),
-                   "devices": int(self.mesh.devices.size)}
+        summary = {
+            "env": cfg.env,
+            "algo": cfg.algo,
+            "preset": cfg.preset,
+            "seeds": list(range(cfg.seed, cfg.seed + cfg.seeds)),
+            "env_steps_per_seed": cfg.iterations * cfg.num_envs,
+            "compile_s": round(compile_s, 2),
+            "train_s": round(train_s, 2),
+            "env_steps_per_s": round(total / max(train_s, 1e-9), 1),
+            "devices": int(self.mesh.devices.size),
+        }
         if is_writer():
             m = read_metrics(self.out / "metrics.csv")
             summary.update(summarize(m))
             if len(m["seed"]):
-                plot_curve(m, self.out / "curve.png", f"{cfg.algo} on {cfg.env} ({cfg.preset})")
+                plot_curve(
+                    m, self.out / "curve.png", f"{cfg.algo} on {cfg.env} ({cfg.preset})"
+                )
             summary["complete"] = True
-            _atomic_write(self.out / "summary.json", json.dumps(summary, indent=2) + "\n")
+            _atomic_write(
+                self.out / "summary.json", json.dumps(summary, indent=2) + "\n"
+            )
         return summary
 
 
 def write_config(cfg: RunConfig, out_dir: Path) -> None:
     if is_writer():
-        _atomic_write(Path(out_dir) / "config.json",
-                      json.dumps(configs.to_dict(cfg), indent=2) + "\n")
+        _atomic_write(
+            Path(out_dir) / "config.json",
+            json.dumps(configs.to_dict(cfg), indent=2) + "\n",
+        )
 
 
 def read_config(out_dir: Path) -> RunConfig:
-    return configs.from_dict(RunConfig, json.loads((Path(out_dir) / "config.json").read_text()))
+    return configs.from_dict(
+        RunConfig, json.loads((Path(out_dir) / "config.json").read_text())
+    )

@@ -116,8 +116,14 @@ class TD3State:
 class TD3:
     """TD3 for one agent; `low`/`high` are the action bounds (arrays of [action_size])."""
 
-    def __init__(self, cfg: TD3Config, obs_size: int, action_size: int,
-                 low: float | jax.Array = -1.0, high: float | jax.Array = 1.0):
+    def __init__(
+        self,
+        cfg: TD3Config,
+        obs_size: int,
+        action_size: int,
+        low: float | jax.Array = -1.0,
+        high: float | jax.Array = 1.0,
+    ):
         self.cfg = cfg
         self.obs_size = obs_size
         self.action_size = action_size
@@ -141,9 +147,14 @@ class TD3:
         act = jnp.zeros((1, self.action_size))
         actor = self.actor_net.init(k_actor, obs)
         critic = self.critic_net.init(k_critic, obs, act)
-        return TD3State(actor=actor, critic=critic, target_actor=actor, target_critic=critic,
-                        actor_opt=self.actor_tx.init(actor),
-                        critic_opt=self.critic_tx.init(critic))
+        return TD3State(
+            actor=actor,
+            critic=critic,
+            target_actor=actor,
+            target_critic=critic,
+            actor_opt=self.actor_tx.init(actor),
+            critic_opt=self.critic_tx.init(critic),
+        )
 
     def policy(self, params: dict, obs: jax.Array) -> jax.Array:
         """The deterministic policy pi(s), in env units."""
@@ -152,19 +163,28 @@ class TD3:
     def explore(self, state: TD3State, obs: jax.Array, key: jax.Array) -> jax.Array:
         """pi(s) plus Gaussian exploration noise, clipped to the bounds."""
         noise = jax.random.normal(key, obs.shape[:-1] + (self.action_size,))
-        action = self.policy(state.actor, obs) + self.cfg.expl_noise * self.half_range * noise
+        action = (
+            self.policy(state.actor, obs)
+            + self.cfg.expl_noise * self.half_range * noise
+        )
         return jnp.clip(action, self.low, self.high)
 
     def random_action(self, key: jax.Array, batch_shape: tuple[int, ...]) -> jax.Array:
         """Uniform random actions within the bounds (warm-up)."""
-        return jax.random.uniform(key, batch_shape + (self.action_size,),
-                                  minval=self.low, maxval=self.high)
+        return jax.random.uniform(
+            key, batch_shape + (self.action_size,), minval=self.low, maxval=self.high
+        )
 
     def q_values(self, params: dict, obs: jax.Array, action: jax.Array):
         return self.critic_net.apply(params, obs, action)
 
-    def update(self, state: TD3State, batch: Transition, key: jax.Array,
-               update_actor: jax.Array | bool) -> tuple[TD3State, dict]:
+    def update(
+        self,
+        state: TD3State,
+        batch: Transition,
+        key: jax.Array,
+        update_actor: jax.Array | bool,
+    ) -> tuple[TD3State, dict]:
         """One critic update, then (when `update_actor`) an actor and Polyak target update.
 
         `update_actor` should be unbatched (the trainer derives it from its global update
@@ -173,10 +193,13 @@ class TD3:
         cfg = self.cfg
         noise = jax.random.normal(key, batch.action.shape) * cfg.policy_noise
         noise = jnp.clip(noise, -cfg.noise_clip, cfg.noise_clip) * self.half_range
-        next_action = jnp.clip(self.policy(state.target_actor, batch.next_obs) + noise,
-                               self.low, self.high)
+        next_action = jnp.clip(
+            self.policy(state.target_actor, batch.next_obs) + noise, self.low, self.high
+        )
         tq1, tq2 = self.q_values(state.target_critic, batch.next_obs, next_action)
-        target = batch.reward + cfg.gamma * (1.0 - batch.terminal) * jnp.minimum(tq1, tq2)
+        target = batch.reward + cfg.gamma * (1.0 - batch.terminal) * jnp.minimum(
+            tq1, tq2
+        )
         target = jax.lax.stop_gradient(target)
 
         def critic_loss(params):
@@ -184,27 +207,41 @@ class TD3:
             loss = jnp.mean((q1 - target) ** 2) + jnp.mean((q2 - target) ** 2)
             return loss, q1
 
-        (c_loss, q1), grads = jax.value_and_grad(critic_loss, has_aux=True)(state.critic)
-        updates, critic_opt = self.critic_tx.update(grads, state.critic_opt, state.critic)
+        (c_loss, q1), grads = jax.value_and_grad(critic_loss, has_aux=True)(
+            state.critic
+        )
+        updates, critic_opt = self.critic_tx.update(
+            grads, state.critic_opt, state.critic
+        )
         critic = optax.apply_updates(state.critic, updates)
         state = state.replace(critic=critic, critic_opt=critic_opt)
 
         def actor_step(state):
             def actor_loss(params):
-                q1, _ = self.q_values(state.critic, batch.obs, self.policy(params, batch.obs))
+                q1, _ = self.q_values(
+                    state.critic, batch.obs, self.policy(params, batch.obs)
+                )
                 return -jnp.mean(q1)
 
             a_loss, grads = jax.value_and_grad(actor_loss)(state.actor)
-            updates, actor_opt = self.actor_tx.update(grads, state.actor_opt, state.actor)
+            updates, actor_opt = self.actor_tx.update(
+                grads, state.actor_opt, state.actor
+            )
             actor = optax.apply_updates(state.actor, updates)
-            polyak = lambda t, s: (1 - cfg.tau) * t + cfg.tau * s  # noqa: E731
+            polyak = lambda t, s: (1 - cfg.tau) * t + cfg.tau * s
             return state.replace(
-                actor=actor, actor_opt=actor_opt,
+                actor=actor,
+                actor_opt=actor_opt,
                 target_actor=jax.tree.map(polyak, state.target_actor, actor),
                 target_critic=jax.tree.map(polyak, state.target_critic, state.critic),
             ), a_loss
 
-        state, a_loss = jax.lax.cond(update_actor, actor_step,
-                                     lambda s: (s, jnp.zeros((), jnp.float32)), state)
-        metrics = {"loss/critic": c_loss, "loss/actor": a_loss, "train/q_mean": jnp.mean(q1)}
+        state, a_loss = jax.lax.cond(
+            update_actor, actor_step, lambda s: (s, jnp.zeros((), jnp.float32)), state
+        )
+        metrics = {
+            "loss/critic": c_loss,
+            "loss/actor": a_loss,
+            "train/q_mean": jnp.mean(q1),
+        }
         return state, metrics

@@ -25,7 +25,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -66,7 +67,7 @@ class RunConfig:
     """Continue the run in `out` from its last checkpoint."""
     overwrite: bool = False
     """Replace an existing run directory."""
-    td3: TD3Config = TD3Config()
+    td3: TD3Config = dataclasses.field(default_factory=TD3Config)
     """TD3 hyperparameters."""
 
     @property
@@ -101,7 +102,9 @@ def validate(cfg: RunConfig) -> None:
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name} must be at least 1, got {getattr(cfg, name)}")
     if cfg.steps % cfg.num_envs:
-        raise ValueError(f"steps ({cfg.steps}) must be a multiple of num_envs ({cfg.num_envs})")
+        raise ValueError(
+            f"steps ({cfg.steps}) must be a multiple of num_envs ({cfg.num_envs})"
+        )
     t = cfg.td3
     for name in ("batch_size", "buffer_size", "policy_delay", "updates_per_step"):
         if getattr(t, name) < 1:
@@ -148,10 +151,15 @@ def make_train(cfg: RunConfig, env) -> Trainer:
         k_env, k_agent, k_loop = jax.random.split(key, 3)
         env_state = venv.reset(jax.random.split(k_env, n_envs))
         obs = jnp.zeros((env.observation_size,))
-        example = Transition(obs, jnp.zeros((env.action_size,)), jnp.zeros(()), obs,
-                             jnp.zeros(()))
-        return SeedState(env=env_state, agent=algo.init(k_agent),
-                         buffer=replay.init(example, cfg.buffer_capacity), key=k_loop)
+        example = Transition(
+            obs, jnp.zeros((env.action_size,)), jnp.zeros(()), obs, jnp.zeros(())
+        )
+        return SeedState(
+            env=env_state,
+            agent=algo.init(k_agent),
+            buffer=replay.init(example, cfg.buffer_capacity),
+            key=k_loop,
+        )
 
     def learn(agent, buffer, key, t):
         # UPDATES: updates_per_step TD3 updates; the actor delay counts global updates.
@@ -160,13 +168,19 @@ def make_train(cfg: RunConfig, env) -> Trainer:
             key, k_sample, k_update = jax.random.split(key, 3)
             batch = replay.sample(buffer, k_sample, cfg.td3.batch_size)
             index = (t - warmup) * n_upd + j
-            agent, m = algo.update(agent, batch, k_update, index % cfg.td3.policy_delay == 0)
-            m["train/actor_updates"] = (index % cfg.td3.policy_delay == 0).astype(jnp.float32)
+            agent, m = algo.update(
+                agent, batch, k_update, index % cfg.td3.policy_delay == 0
+            )
+            m["train/actor_updates"] = (index % cfg.td3.policy_delay == 0).astype(
+                jnp.float32
+            )
             return (agent, key), m
 
         (agent, _), m = jax.lax.scan(one, (agent, key), jnp.arange(n_upd))
-        m = {k: jnp.sum(v) if k in ("train/actor_updates", "loss/actor") else jnp.mean(v)
-             for k, v in m.items()}
+        m = {
+            k: jnp.sum(v) if k in ("train/actor_updates", "loss/actor") else jnp.mean(v)
+            for k, v in m.items()
+        }
         return agent, m
 
     def real_step(s: SeedState, t: jax.Array) -> tuple[SeedState, dict]:
@@ -178,23 +192,36 @@ def make_train(cfg: RunConfig, env) -> Trainer:
         action = jax.lax.cond(
             t < warmup,
             lambda k: jax.vmap(lambda kk: algo.random_action(kk, (n_envs,)))(k),
-            lambda k: jax.vmap(algo.explore)(s.agent, obs, k), k_act)
+            lambda k: jax.vmap(algo.explore)(s.agent, obs, k),
+            k_act,
+        )
         # ENV STEP over the seeds' envs as one flat batch, so the wrapper's restart `cond`
         # keeps an unbatched predicate. done = 1 on an episode's last step; obs is then
         # the restart and info["final_obs"] the true next observation.
-        flat = jax.tree.map(lambda x: x.reshape((n_seeds * n_envs,) + x.shape[2:]), s.env)
+        flat = jax.tree.map(
+            lambda x: x.reshape((n_seeds * n_envs,) + x.shape[2:]), s.env
+        )
         nxt = venv.step(flat, action.reshape((n_seeds * n_envs, -1)))
         nxt = jax.tree.map(lambda x: x.reshape((n_seeds, n_envs) + x.shape[1:]), nxt)
         terminal = nxt.done * (1.0 - nxt.info["truncation"])
-        transition = Transition(obs, action, nxt.reward, nxt.info["final_obs"], terminal)
+        transition = Transition(
+            obs, action, nxt.reward, nxt.info["final_obs"], terminal
+        )
         buffer = jax.vmap(replay.add)(s.buffer, transition)
-        zero_m = {"loss/critic": 0.0, "loss/actor": 0.0, "train/q_mean": 0.0,
-                  "train/actor_updates": 0.0}
+        zero_m = {
+            "loss/critic": 0.0,
+            "loss/actor": 0.0,
+            "train/q_mean": 0.0,
+            "train/actor_updates": 0.0,
+        }
         agent, learn_m = jax.lax.cond(
             t >= warmup,
             lambda a, b, k: jax.vmap(learn, in_axes=(0, 0, 0, None))(a, b, k, t),
             lambda a, b, k: (a, jax.tree.map(lambda v: jnp.zeros((n_seeds,)), zero_m)),
-            s.agent, buffer, k_learn)
+            s.agent,
+            buffer,
+            k_learn,
+        )
         ep = nxt.info["episode_metrics"]
         metrics = {
             "episode/done": nxt.done,

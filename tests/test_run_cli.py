@@ -20,16 +20,26 @@ import pytest
 
 from experiments import run as run_cli
 
-ARGS = ["env=probe_bandit", "seeds=2", "steps=2400", "num_envs=2", "chunk_steps=200",
-        "keep_checkpoints=2", "td3.hidden=16,16", "td3.batch_size=32",
-        "td3.warmup_steps=100"]
+ARGS = [
+    "env=probe_bandit",
+    "seeds=2",
+    "steps=2400",
+    "num_envs=2",
+    "chunk_steps=200",
+    "keep_checkpoints=2",
+    "td3.hidden=16,16",
+    "td3.batch_size=32",
+    "td3.warmup_steps=100",
+]
 TIMEOUT = 300
 
 
 def _env(devices: int = 1) -> dict:
     env = dict(os.environ)
-    env.setdefault("JAX_COMPILATION_CACHE_DIR",
-                   str(Path(__file__).resolve().parents[1] / ".jax_cache"))
+    env.setdefault(
+        "JAX_COMPILATION_CACHE_DIR",
+        str(Path(__file__).resolve().parents[1] / ".jax_cache"),
+    )
     env.pop("XLA_FLAGS", None)
     if devices > 1:
         env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
@@ -37,8 +47,14 @@ def _env(devices: int = 1) -> dict:
 
 
 def _run(args, devices: int = 1) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "experiments.run", *args], env=_env(devices),
-                          capture_output=True, text=True, timeout=TIMEOUT)
+    return subprocess.run(
+        [sys.executable, "-m", "experiments.run", *args],
+        env=_env(devices),
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT,
+    )
 
 
 def _rows(out: Path) -> list[dict]:
@@ -60,11 +76,24 @@ def reference(tmp_path_factory):
 
 def test_run_directory(reference):
     out, proc = reference
-    assert {"config.json", "metrics.csv", "curve.png", "summary.json", "checkpoints"} <= {
-        p.name for p in out.iterdir()}
+    assert {
+        "config.json",
+        "metrics.csv",
+        "curve.png",
+        "summary.json",
+        "checkpoints",
+    } <= {p.name for p in out.iterdir()}
     rows = _rows(out)
-    assert list(rows[0]) == ["seed", "env", "env_steps", "episode_return", "episode_cost",
-                             "episode_cost_continuous", "episode_length", "wall_time_s"]
+    assert list(rows[0]) == [
+        "seed",
+        "env",
+        "env_steps",
+        "episode_return",
+        "episode_cost",
+        "episode_cost_continuous",
+        "episode_length",
+        "wall_time_s",
+    ]
     # Bandit episodes last one step: one row per env step of every env of every seed.
     assert len(rows) == 2 * 2400
     assert {r["seed"] for r in rows} == {"0", "1"}
@@ -91,9 +120,13 @@ def test_refuses_to_overwrite(reference, capsys):
 def test_kill_and_resume_matches_uninterrupted(reference, tmp_path):
     ref_out, _ = reference
     out = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-m", "experiments.run", *ARGS, f"out={out}"],
-                            env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "experiments.run", *ARGS, f"out={out}"],
+        env=_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     progress = 0
     try:
         for line in proc.stdout:
@@ -129,8 +162,12 @@ def test_seeds_sharded_over_two_devices(reference, tmp_path):
     assert len(a) == len(b)
     early = [i for i, r in enumerate(b) if int(r["env_steps"]) <= 400]
     for col in ("episode_return", "episode_cost_continuous"):
-        np.testing.assert_allclose([float(a[i][col]) for i in early],
-                                   [float(b[i][col]) for i in early], rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(
+            [float(a[i][col]) for i in early],
+            [float(b[i][col]) for i in early],
+            rtol=1e-4,
+            atol=1e-4,
+        )
 
 
 def test_resume_must_not_change_the_config(reference, capsys):
@@ -139,19 +176,25 @@ def test_resume_must_not_change_the_config(reference, capsys):
         run_cli.main([f"out={out}", "resume=true", "seeds=3"])
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["env=ball_rn"], "unknown env 'ball_rn'; valid: ball_run"),
-    (["algo=tdd3"], "unknown algo 'tdd3'; valid: td3"),
-    (["td3.batch_sise=3"], "unknown option 'td3.batch_sise'; valid: td3.batch_size"),
-    (["td3.batch_size=lots"], "td3.batch_size must be an integer, got 'lots'"),
-    (["td3.hidden=64,x"], "td3.hidden must be comma-separated integers"),
-    (["steps=-5"], "steps must not be negative"),
-    (["seeds=0"], "seeds must be at least 1"),
-    (["resume=maybe"], "resume must be true or false"),
-    (["resume=true"], "resume=true needs out=DIR"),
-    (["out=/nonexistent/run", "resume=true"], "nothing to resume"),
-    (["preset=bsg"], "unknown preset 'bsg'; valid: bsg14"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["env=ball_rn"], "unknown env 'ball_rn'; valid: ball_run"),
+        (["algo=tdd3"], "unknown algo 'tdd3'; valid: td3"),
+        (
+            ["td3.batch_sise=3"],
+            "unknown option 'td3.batch_sise'; valid: td3.batch_size",
+        ),
+        (["td3.batch_size=lots"], "td3.batch_size must be an integer, got 'lots'"),
+        (["td3.hidden=64,x"], "td3.hidden must be comma-separated integers"),
+        (["steps=-5"], "steps must not be negative"),
+        (["seeds=0"], "seeds must be at least 1"),
+        (["resume=maybe"], "resume must be true or false"),
+        (["resume=true"], "resume=true needs out=DIR"),
+        (["out=/nonexistent/run", "resume=true"], "nothing to resume"),
+        (["preset=bsg"], "unknown preset 'bsg'; valid: bsg14"),
+    ],
+)
 def test_bad_input(argv, message):
     with pytest.raises(SystemExit) as info:
         run_cli.main(argv)

@@ -19,17 +19,41 @@ from shrl_jax.td3 import TD3Config
 from shrl_jax.trainer import RunConfig, make_env, make_train, seed_keys, validate
 
 BANDIT = RunConfig(
-    env="probe_bandit", seeds=2, steps=2400, num_envs=4,
-    td3=TD3Config(hidden=(32, 32), batch_size=64, warmup_steps=200, critic_lr=3e-3,
-                  actor_lr=3e-3, updates_per_step=2, expl_noise=0.3),
+    env="probe_bandit",
+    seeds=2,
+    steps=2400,
+    num_envs=4,
+    td3=TD3Config(
+        hidden=(32, 32),
+        batch_size=64,
+        warmup_steps=200,
+        critic_lr=3e-3,
+        actor_lr=3e-3,
+        updates_per_step=2,
+        expl_noise=0.3,
+    ),
 )
 CONSTANT = RunConfig(
-    env="probe_constant", seeds=1, steps=1600, num_envs=4,
-    td3=TD3Config(hidden=(32, 32), batch_size=64, warmup_steps=100, gamma=0.5, tau=0.05,
-                  critic_lr=3e-3, updates_per_step=2),
+    env="probe_constant",
+    seeds=1,
+    steps=1600,
+    num_envs=4,
+    td3=TD3Config(
+        hidden=(32, 32),
+        batch_size=64,
+        warmup_steps=100,
+        gamma=0.5,
+        tau=0.05,
+        critic_lr=3e-3,
+        updates_per_step=2,
+    ),
 )
 TINY = RunConfig(
-    env="probe_constant", seeds=2, steps=48, num_envs=2, chunk_steps=24,
+    env="probe_constant",
+    seeds=2,
+    steps=48,
+    num_envs=2,
+    chunk_steps=24,
     td3=TD3Config(hidden=(8,), batch_size=8, warmup_steps=8),
 )
 
@@ -106,7 +130,9 @@ def test_final_obs_is_stored_as_next_obs(constant):
     nxt = np.asarray(data.next_obs).reshape(-1, n_envs, 3)[:-1]
     following = np.asarray(data.obs).reshape(-1, n_envs, 3)[1:]
     same = np.all(nxt == following, axis=-1)
-    steps = np.arange(len(same))  # same[t] compares step t's next_obs with step t+1's obs
+    steps = np.arange(
+        len(same)
+    )  # same[t] compares step t's next_obs with step t+1's obs
     # Buffer slots are in time order here (it never wrapped: capacity = all transitions).
     ends = (steps % 4) == 3
     assert same[~ends].all()
@@ -115,7 +141,7 @@ def test_final_obs_is_stored_as_next_obs(constant):
 
 def test_same_seed_same_metrics_and_seeds_differ(bandit):
     _, train, state, metrics = bandit
-    state2, metrics2 = train(seed_keys(BANDIT))
+    _, metrics2 = train(seed_keys(BANDIT))
     for a, b in zip(jax.tree.leaves(metrics), jax.tree.leaves(metrics2)):
         np.testing.assert_array_equal(a, b)
     ret = np.asarray(metrics["episode/return"])
@@ -155,10 +181,13 @@ def test_scan_equals_python_loop(tiny):
         rows.append(m)
     m_loop = jax.tree.map(lambda *xs: jnp.stack(xs, axis=1), *rows)
     for key in m_scan:
-        np.testing.assert_allclose(m_scan[key], m_loop[key], rtol=1e-5, atol=1e-6,
-                                   err_msg=key)
-    for a, b in zip(jax.tree.leaves(jax.tree.map(_data, scanned)),
-                    jax.tree.leaves(jax.tree.map(_data, state))):
+        np.testing.assert_allclose(
+            m_scan[key], m_loop[key], rtol=1e-5, atol=1e-6, err_msg=key
+        )
+    for a, b in zip(
+        jax.tree.leaves(jax.tree.map(_data, scanned)),
+        jax.tree.leaves(jax.tree.map(_data, state)),
+    ):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
@@ -174,8 +203,10 @@ def test_chunks_past_the_end_are_no_ops(tiny):
         state, _ = chunk(state, jnp.int32(t0))
     after, metrics = chunk(state, jnp.int32(TINY.iterations))
     assert float(np.asarray(metrics["episode/done"]).sum()) == 0.0
-    for a, b in zip(jax.tree.leaves(jax.tree.map(_data, after)),
-                    jax.tree.leaves(jax.tree.map(_data, state))):
+    for a, b in zip(
+        jax.tree.leaves(jax.tree.map(_data, after)),
+        jax.tree.leaves(jax.tree.map(_data, state)),
+    ):
         np.testing.assert_array_equal(a, b)
 
 
@@ -206,12 +237,15 @@ def test_replay_buffer_wraps_and_samples_filled_slots():
     assert set(np.asarray(sample["x"]).tolist()) == {1.0, 2.0}
 
 
-@pytest.mark.parametrize("change, message", [
-    ({"seeds": 0}, "seeds must be at least 1"),
-    ({"steps": 10, "num_envs": 3}, "multiple of num_envs"),
-    ({"td3": TD3Config(gamma=1.5)}, "td3.gamma"),
-    ({"td3": TD3Config(hidden=())}, "td3.hidden"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"seeds": 0}, "seeds must be at least 1"),
+        ({"steps": 10, "num_envs": 3}, "multiple of num_envs"),
+        ({"td3": TD3Config(gamma=1.5)}, "td3.gamma"),
+        ({"td3": TD3Config(hidden=())}, "td3.hidden"),
+    ],
+)
 def test_validate(change, message):
     with pytest.raises(ValueError, match=message):
         validate(dataclasses.replace(TINY, **change))
