@@ -117,11 +117,10 @@ def test_refuses_to_overwrite(reference, capsys):
     assert "already complete" in capsys.readouterr().out
 
 
-def test_kill_and_resume_matches_uninterrupted(reference, tmp_path):
-    ref_out, _ = reference
-    out = tmp_path / "killed"
+def _kill_and_resume(args, out: Path, ref_out: Path, kill_after: int) -> None:
+    """Runs `args`, SIGKILLs it after `kill_after` chunks, resumes, compares with ref_out."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "experiments.run", *ARGS, f"out={out}"],
+        [sys.executable, "-m", "experiments.run", *args, f"out={out}"],
         env=_env(),
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
@@ -131,12 +130,12 @@ def test_kill_and_resume_matches_uninterrupted(reference, tmp_path):
     try:
         for line in proc.stdout:
             progress += "env steps/s" in line
-            if progress == 3:  # three chunks done and checkpointed, the fourth running
+            if progress == kill_after:  # chunks done and checkpointed, the next running
                 os.kill(proc.pid, signal.SIGKILL)
                 break
     finally:
         proc.wait(timeout=TIMEOUT)
-    assert progress == 3, "the run ended before it could be killed"
+    assert progress == kill_after, "the run ended before it could be killed"
     assert not (out / "summary.json").exists()  # not marked complete
     resumed = _run([f"out={out}", "resume=true"])
     assert resumed.returncode == 0, resumed.stderr[-3000:]
@@ -147,6 +146,29 @@ def test_kill_and_resume_matches_uninterrupted(reference, tmp_path):
     for key in a:
         if key.startswith("final_"):
             assert a[key] == b[key], key
+
+
+def test_kill_and_resume_matches_uninterrupted(reference, tmp_path):
+    _kill_and_resume(ARGS, tmp_path / "killed", reference[0], kill_after=3)
+
+
+@pytest.mark.slow
+def test_kill_and_resume_on_a_real_task(tmp_path):
+    """The same on ball_run: MJX state (zero-size leaves included) through orbax."""
+    args = [
+        "env=ball_run",
+        "seeds=2",
+        "steps=900",
+        "chunk_steps=300",
+        "td3.hidden=16,16",
+        "td3.batch_size=32",
+        "td3.warmup_steps=200",
+    ]
+    ref = tmp_path / "reference"
+    proc = _run([*args, f"out={ref}"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert len(_rows(ref)) == 2 * (900 // 250)  # original preset: 250-step episodes
+    _kill_and_resume(args, tmp_path / "killed", ref, kill_after=1)
 
 
 def test_seeds_sharded_over_two_devices(reference, tmp_path):
