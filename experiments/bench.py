@@ -170,6 +170,7 @@ def machine_stamp() -> str:
 
 
 def bench_envs(quick: bool) -> str:
+    load_start = os.getloadavg()[0]
     batches = [1, 1024] if quick else [1, 256, 1024, 4096]
     steps, repeats = (100, 3) if quick else (200, 5)
     rows = []

@@ -111,7 +111,9 @@ def main(argv: list[str]) -> int:
         from experiments.bench import machine_stamp, write_section
 
         args = " ".join(argv)
-        write_section("stress", f"### Hang stress test\n\nCommand: `python -m experiments.stress "
+        section = "stress" if cfg["pin"] else "stress-unpinned"
+        setup = "pinned, the default" if cfg["pin"] else "unpinned, for comparison"
+        write_section(section, f"### Hang stress test ({setup})\n\nCommand: `python -m experiments.stress "
                       f"{args}`\n\nMachine: {machine_stamp()}\n\nResult: {line}\n")
     return 0 if counts["hang"] == 0 and counts["error"] == 0 else 1
 
