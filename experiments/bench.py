@@ -193,7 +193,9 @@ def bench_envs(quick: bool) -> str:
     return (
         f"### Env throughput\n\nCommand: `{cmd}` (preset bsg14, random actions, restarts "
         f"included; medians of {repeats} repeats)\n\nMachine: {machine_stamp()}\n\n"
-        f"{header}\n" + "\n".join(rows) + "\n"
+        f"{header}\n" + "\n".join(rows) + "\n\n"
+        f"1-minute load average: {load_start:.2f} at the start, {os.getloadavg()[0]:.2f} at the "
+        "end (about 2 means both cores were busy with this benchmark alone).\n"
     )
 
 
