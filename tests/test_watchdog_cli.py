@@ -79,3 +79,22 @@ def test_run_cli_bad_input_exits_nonzero_without_traceback():
                          capture_output=True, text=True, timeout=120)
     assert out.returncode != 0
     assert "unknown env 'ball_walk'" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_launcher_restarts_a_hung_command_with_resume(tmp_path):
+    marker = tmp_path / "attempts"
+    script = tmp_path / "flaky.py"
+    script.write_text(
+        "import sys, pathlib\n"
+        f"p = pathlib.Path({str(marker)!r})\n"
+        "p.write_text(p.read_text() + ' '.join(sys.argv[1:]) + '\\n' if p.exists() else "
+        "' '.join(sys.argv[1:]) + '\\n')\n"
+        f"sys.exit(0 if 'resume=true' in sys.argv else {HANG_EXIT_CODE})\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-m", "experiments.launch", "--retries", "2", "--retry-append",
+         "resume=true", "--", sys.executable, str(script), "out=x"],
+        capture_output=True, text=True, timeout=60,
+    )
+    assert out.returncode == 0, out.stderr
+    assert marker.read_text().splitlines() == ["out=x", "out=x resume=true"]
