@@ -26,6 +26,8 @@ from shrl_jax.probe_envs import PROBE_NAMES
 from shrl_jax.trainer import ALGOS, RUN_CONTROL_FIELDS, RunConfig, validate
 
 HELP_WORDS = ("help", "--help", "-h")
+RUNS_DIR = "runs"
+"""Where runs without out= go (relative to the working directory)."""
 
 
 def _print(*args):
@@ -51,14 +53,37 @@ def parse(argv: list[str]) -> tuple[RunConfig, set[str], bool]:
     return cfg, given, want_help
 
 
+def default_dir(cfg: RunConfig) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return Path(RUNS_DIR) / f"{cfg.env}__{cfg.algo}__{cfg.seed}__{stamp}"
+
+
+def latest_incomplete(cfg: RunConfig) -> Path:
+    """The newest unfinished default run directory of this env, algo and seed.
+
+    So that `resume=true` works without out= (e.g. when `experiments.launch --retries`
+    restarts a default run that the watchdog ended as hung).
+    """
+    pattern = f"{cfg.env}__{cfg.algo}__{cfg.seed}__*"
+    runs = sorted(
+        p
+        for p in Path(RUNS_DIR).glob(pattern)
+        if (p / "config.json").exists() and not (p / "summary.json").exists()
+    )
+    if not runs:
+        raise SystemExit(
+            f"error: resume=true without out=: no unfinished run {RUNS_DIR}/{pattern} "
+            "(give out=DIR)"
+        )
+    return runs[-1]
+
+
 def prepare_dir(cfg: RunConfig, given: set[str]) -> tuple[RunConfig, Path]:
     """The run directory, created or checked; on resume the saved config (checked)."""
     from shrl_jax.runner import read_config, write_config
 
     if cfg.resume:
-        if not cfg.out:
-            raise SystemExit("error: resume=true needs out=DIR (the run to continue)")
-        out = Path(cfg.out)
+        out = Path(cfg.out) if cfg.out else latest_incomplete(cfg)
         if not (out / "config.json").exists():
             raise SystemExit(f"error: nothing to resume in {out} (no config.json)")
         saved = read_config(out)
@@ -72,8 +97,7 @@ def prepare_dir(cfg: RunConfig, given: set[str]) -> tuple[RunConfig, Path]:
                 )
         keep = {k: getattr(cfg, k) for k in RUN_CONTROL_FIELDS}
         return configs.unflatten(saved, keep), out
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    out = Path(cfg.out or f"runs/{cfg.env}__{cfg.algo}__{cfg.seed}__{stamp}")
+    out = Path(cfg.out) if cfg.out else default_dir(cfg)
     if out.exists() and any(out.iterdir()):
         if not cfg.overwrite:
             raise SystemExit(

@@ -212,7 +212,7 @@ def test_resume_must_not_change_the_config(reference, capsys):
         (["steps=-5"], "steps must not be negative"),
         (["seeds=0"], "seeds must be at least 1"),
         (["resume=maybe"], "resume must be true or false"),
-        (["resume=true"], "resume=true needs out=DIR"),
+        (["env=probe_bandit", "seed=12345", "resume=true"], "no unfinished run"),
         (["out=/nonexistent/run", "resume=true"], "nothing to resume"),
         (["preset=bsg"], "unknown preset 'bsg'; valid: bsg14"),
     ],
@@ -237,6 +237,26 @@ def test_help_prints_the_resolved_config(capsys):
     assert "seeds=4  # Number of seeds" in out
     assert "td3.hidden=32,32  # Hidden layer widths" in out
     assert "td3.tau=0.005  # Polyak rate" in out
+
+
+def test_resume_without_out_picks_the_latest_unfinished_default_run(
+    tmp_path, monkeypatch
+):
+    monkeypatch.setattr(run_cli, "RUNS_DIR", str(tmp_path))
+    for stamp, finished in (
+        ("20260101-000000", False),
+        ("20260102-000000", False),
+        ("20260103-000000", True),
+    ):
+        d = tmp_path / f"probe_bandit__td3__7__{stamp}"
+        d.mkdir()
+        (d / "config.json").write_text("{}")
+        if finished:
+            (d / "summary.json").write_text("{}")
+    cfg = run_cli.RunConfig(env="probe_bandit", seed=7, resume=True)
+    assert (
+        run_cli.latest_incomplete(cfg).name == "probe_bandit__td3__7__20260102-000000"
+    )
 
 
 def test_overwrite_refuses_a_directory_that_is_not_a_run(tmp_path):
