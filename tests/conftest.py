@@ -1,11 +1,9 @@
-"""Shared set-up: the persistent compilation cache, and env rollouts compiled once per session."""
+"""Shared set-up: the persistent compilation cache (the same folder as every experiment script,
+see experiments/__init__.py), so programs compiled once are loaded in later sessions."""
 
 import os
 
-os.environ.setdefault(
-    "JAX_COMPILATION_CACHE_DIR",
-    os.path.join(os.path.dirname(os.path.dirname(__file__)), ".jax_cache"),
-)
+import experiments  # noqa: F401  sets JAX_COMPILATION_CACHE_DIR before jax is imported
 
 import jax  # noqa: E402
 
