@@ -38,8 +38,12 @@ class FreshAutoResetWrapper(Wrapper):
         state.info["final_obs"] = state.obs
         state.info["final_constraints"] = state.info["constraints"]
 
+        # The key stream advances every step, outside the cond, so that under an outer vmap
+        # (where the cond becomes a select) no key is both consumed and carried on.
+        keys = jax.vmap(jax.random.split)(state.info["reset_key"])
+        state.info["reset_key"] = keys[:, 1]
+
         def restart(state: State) -> State:
-            keys = jax.vmap(jax.random.split)(state.info["reset_key"])
             fresh = self.env.reset(keys[:, 0])
             done = state.done.astype(bool)
 
@@ -51,7 +55,6 @@ class FreshAutoResetWrapper(Wrapper):
             for key, value in fresh.info.items():
                 if key not in _EPISODE_KEYS:
                     info[key] = jax.tree.map(pick, value, state.info[key])
-            info["reset_key"] = keys[:, 1]
             return state.replace(
                 pipeline_state=jax.tree.map(pick, fresh.pipeline_state, state.pipeline_state),
                 obs=pick(fresh.obs, state.obs),

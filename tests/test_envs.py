@@ -211,3 +211,26 @@ def test_car_probe(replays):
     assert pos[-1, 0] == pytest.approx(20.4, rel=0.05)
     top = np.max(np.linalg.norm(np.diff(pos[:, :2], axis=0), axis=1)) / env.dt
     assert top == pytest.approx(3.5, rel=0.05)
+
+
+def test_no_key_reuse_under_an_outer_vmap():
+    """Seeds vmapped around the batched env: the restart cond becomes a select there."""
+    venv = wrap_for_training(envs_mjx.make("ball_run", episode_length=3))
+
+    def rollout(key):
+        state = venv.reset(jax.random.split(key, 2))
+
+        def body(state, _):
+            state = venv.step(state, jnp.ones((2, 2)))
+            return state, state.reward
+
+        return jax.lax.scan(body, state, None, length=4)[1]
+
+    with jax.debug_key_reuse(True):
+        jax.jit(jax.vmap(rollout)).lower(jax.random.split(jax.random.key(0), 2))
+
+        def reuses(key):
+            return jax.random.normal(key) + jax.random.normal(key)
+
+        with pytest.raises(Exception, match="(?i)reuse"):
+            jax.jit(reuses).lower(jax.random.key(0))
