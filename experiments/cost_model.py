@@ -1,0 +1,180 @@
+"""Trains (or loads from the cache) the safety layer's cost models; prints the figures.
+
+    python -m experiments.cost_model env=ball_run [preset=original] [samples=500000]
+        [epochs=10] [retrain=false] [drift=false] [spawn=env] [seed=0]
+        [eval_samples=200000] [cache_dir=~/.cache/shrl_jax/cost_models]
+
+env=all runs the three tasks in turn. `help` lists the options.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+# The persistent XLA cache (as `make` sets it): env rollouts take a minute to compile.
+os.environ.setdefault(
+    "JAX_COMPILATION_CACHE_DIR",
+    os.path.join(
+        os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".jax_cache"
+    ),
+)
+
+ENVS = ("ball_circle", "ball_run", "car_run")
+PRESETS = ("original", "bsg14")
+DEFAULTS = {
+    "env": "ball_run",
+    "preset": "original",
+    "samples": 500_000,
+    "eval_samples": 200_000,
+    "epochs": 10,
+    "seed": 0,
+    "drift": False,
+    "spawn": "env",
+    "retrain": False,
+    "cache_dir": "",
+}
+DOCS = {
+    "env": f"task: {', '.join(ENVS)}, or all",
+    "preset": f"benchmark version: {', '.join(PRESETS)}",
+    "samples": "training transitions from random actions (paper: 500,000)",
+    "eval_samples": "held-out transitions for the figures",
+    "epochs": "passes over the training data (paper: 10)",
+    "seed": "root seed of data, held-out data, initialisation and shuffling",
+    "drift": "true: also learn an action-independent term b(s) (not in the paper)",
+    "spawn": "data episode starts: env (the task's own) or wide (across the walls)",
+    "retrain": "true: train even when a valid cached model exists (and replace it)",
+    "cache_dir": "cache directory (default: $SHRL_CACHE_DIR, else "
+    "~/.cache/shrl_jax/cost_models)",
+}
+BOOLS = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
+
+
+def parse(argv: list[str]) -> dict:
+    import difflib
+
+    cfg = dict(DEFAULTS)
+    for arg in argv:
+        if arg in ("help", "-h", "--help"):
+            for k, v in DEFAULTS.items():
+                print(f"{k}={v}  # {DOCS[k]}")
+            sys.exit(0)
+        key, sep, value = arg.partition("=")
+        if not sep:
+            raise SystemExit(f"error: expected key=value, got {arg!r}")
+        if key not in DEFAULTS:
+            close = difflib.get_close_matches(key, DEFAULTS, n=3) or list(DEFAULTS)
+            raise SystemExit(
+                f"error: unknown option {key!r}; valid: {', '.join(close)}"
+            )
+        default = DEFAULTS[key]
+        if isinstance(default, bool):
+            if value.lower() not in BOOLS:
+                raise SystemExit(f"error: {key} must be true or false, got {value!r}")
+            value = BOOLS[value.lower()]
+        elif isinstance(default, int):
+            try:
+                value = int(value.replace("_", ""))
+            except ValueError:
+                raise SystemExit(
+                    f"error: {key} must be an integer, got {value!r}"
+                ) from None
+            if value < (0 if key == "seed" else 1):
+                raise SystemExit(f"error: {key} must be positive, got {value}")
+        cfg[key] = value
+    if cfg["env"] not in (*ENVS, "all"):
+        raise SystemExit(
+            f"error: unknown env {cfg['env']!r}; valid: {', '.join(ENVS)}, all"
+        )
+    if cfg["preset"] not in PRESETS:
+        raise SystemExit(
+            f"error: unknown preset {cfg['preset']!r}; valid: {', '.join(PRESETS)}"
+        )
+    if cfg["spawn"] not in ("env", "wide"):
+        raise SystemExit(f"error: unknown spawn {cfg['spawn']!r}; valid: env, wide")
+    if cfg["samples"] < 512:
+        raise SystemExit(
+            f"error: samples must be >= 512 (one minibatch), got {cfg['samples']}"
+        )
+    return cfg
+
+
+def _pct(x) -> str:
+    return "   n/a" if x is None else f"{100 * x:6.2f}%"
+
+
+def format_report(report: dict) -> str:
+    """The figures of one model as a few lines of text."""
+    col, tr, ev = report["collect"], report["train"], report["eval"]
+    cache = report["cache"]
+    status = cache["status"] + (f" ({cache['reason']})" if "reason" in cache else "")
+    when = "" if cache["status"] == "trained" else " (when it was trained)"
+    cfg = report["config"]
+    losses = tr["loss_per_epoch"]
+    lines = [
+        f"{report['env']} preset={report['preset']} drift={str(cfg['drift']).lower()} "
+        f"spawn={cfg['spawn']}: "
+        f"{status}",
+        f"  cache: {cache['path']}",
+        f"  data{when}: {col['train_samples']:,} train + {col['eval_samples']:,} "
+        f"held-out transitions, {col['episode_ends']:,} episode ends in the training "
+        "data; collection "
+        f"{col['train_collect_s']:.1f} s + {col['eval_collect_s']:.1f} s "
+        f"({col['env_steps_per_s']:,} env steps/s; compile {col['compile_s']:.1f} s)",
+        f"  training{when}: {cfg['epochs']} epochs, {tr['steps']:,} minibatches of "
+        f"{cfg['batch_size']} in {tr['train_s']:.1f} s "
+        f"(compile {tr['compile_s']:.1f} s); "
+        f"loss {losses[0]:.3e} -> {losses[-1]:.3e}",
+        f"  held-out figures ({ev['n']:,} transitions; near the wall: |c| < "
+        f"{ev['near_boundary']}; c'=c: the trivial prediction):",
+        "    constraint       mse  mse(c'=c)     sign  sign near  c'=c near   n near"
+        "  crossings  crossing agree",
+    ]
+    for i, c in enumerate(ev["constraints"]):
+        lines.append(
+            f"    {i:10d} {c['mse']:9.3e} {c['mse_zero_action']:10.3e} "
+            f"{_pct(c['sign_agreement'])}"
+            f"    {_pct(c['sign_agreement_near'])}    {_pct(c['persistence_near'])} "
+            f"{c['n_near']:8d} {c['crossings']:10d}        "
+            f"{_pct(c['crossing_agreement'])}"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str]) -> int:
+    cfg = parse(argv)
+    from shrl_jax import cost_model
+
+    config = cost_model.CostModelConfig(
+        samples=cfg["samples"],
+        eval_samples=cfg["eval_samples"],
+        epochs=cfg["epochs"],
+        seed=cfg["seed"],
+        drift=cfg["drift"],
+        spawn=cfg["spawn"],
+    )
+    try:
+        config.validate()
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    names = ENVS if cfg["env"] == "all" else (cfg["env"],)
+    for name in names:
+        t0 = time.perf_counter()
+        result = cost_model.load_or_train(
+            name,
+            cfg["preset"],
+            config,
+            cache_dir=os.path.expanduser(cfg["cache_dir"])
+            if cfg["cache_dir"]
+            else None,
+            retrain=cfg["retrain"],
+            log=lambda msg, name=name: print(f"[{name}] {msg}", flush=True),
+        )
+        print(format_report(result.report))
+        print(f"  wall time of this call: {time.perf_counter() - t0:.1f} s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
