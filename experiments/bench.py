@@ -172,7 +172,9 @@ def machine_stamp() -> str:
 def bench_envs(quick: bool) -> str:
     load_start = os.getloadavg()[0]
     batches = [1, 1024] if quick else [1, 256, 1024, 4096]
-    steps, repeats = (100, 3) if quick else (200, 5)
+    # The same rollout length in both modes, so a full run reuses the quick run's compiled
+    # programs from the persistent cache.
+    steps, repeats = (100, 3) if quick else (100, 5)
     rows = []
     for task in REFERENCE_IDS:
         ref = reference_speed(task, 2000 if quick else 5000, 3)
