@@ -166,7 +166,7 @@ def machine_stamp() -> str:
 
     pkgs = ", ".join(f"{p} {version(p)}" for p in ("jax", "mujoco", "mujoco-mjx", "brax"))
     date = datetime.date.today().isoformat()
-    return f"{cpu}, {len(_cores())} cores, {mem_s}; {pkgs}; Python {platform.python_version()}; {date}"
+    return f"{cpu}, {os.cpu_count()} cores, {mem_s}; {pkgs}; Python {platform.python_version()}; {date}"
 
 
 def bench_envs(quick: bool) -> str:
