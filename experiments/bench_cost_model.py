@@ -17,15 +17,10 @@ import os
 import sys
 import time
 
-os.environ.setdefault(
-    "JAX_COMPILATION_CACHE_DIR",
-    os.path.join(
-        os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".jax_cache"
-    ),
-)
+from envs_mjx import ENV_NAMES as ENVS
+from envs_mjx import PRESET_NAMES as PRESETS
+from experiments.cli import parse_overrides
 
-ENVS = ("ball_circle", "ball_run", "car_run")
-PRESETS = ("original", "bsg14")
 DEFAULTS = {
     "env": "all",
     "preset": "original",
@@ -33,36 +28,20 @@ DEFAULTS = {
     "num_envs": 1000,
     "epochs": 10,
 }
+DOCS = {
+    "env": f"task: {', '.join(ENVS)}, or all",
+    "preset": f"benchmark version: {', '.join(PRESETS)}",
+    "samples": "transitions collected and trained on",
+    "num_envs": "envs stepped together while collecting",
+    "epochs": "passes over the data",
+}
 
 
 def parse(argv: list[str]) -> dict:
-    cfg = dict(DEFAULTS)
-    for arg in argv:
-        key, sep, value = arg.partition("=")
-        if not sep:
-            raise SystemExit(f"error: expected key=value, got {arg!r}")
-        if key not in DEFAULTS:
-            raise SystemExit(
-                f"error: unknown option {key!r}; valid: {', '.join(DEFAULTS)}"
-            )
-        if isinstance(DEFAULTS[key], int):
-            try:
-                value = int(value.replace("_", ""))
-            except ValueError:
-                raise SystemExit(
-                    f"error: {key} must be an integer, got {value!r}"
-                ) from None
-            if value < 1:
-                raise SystemExit(f"error: {key} must be positive, got {value}")
-        cfg[key] = value
-    if cfg["env"] not in (*ENVS, "all"):
-        raise SystemExit(
-            f"error: unknown env {cfg['env']!r}; valid: {', '.join(ENVS)}, all"
-        )
-    if cfg["preset"] not in PRESETS:
-        raise SystemExit(
-            f"error: unknown preset {cfg['preset']!r}; valid: {', '.join(PRESETS)}"
-        )
+    cfg = parse_overrides(argv, DEFAULTS, DOCS, {"env": (*ENVS, "all"), "preset": PRESETS})
+    for key in ("samples", "num_envs", "epochs"):
+        if cfg[key] < 1:
+            raise SystemExit(f"error: {key} must be at least 1, got {cfg[key]}")
     if cfg["samples"] < 512:
         raise SystemExit(
             f"error: samples must be >= 512 (one minibatch), got {cfg['samples']}"

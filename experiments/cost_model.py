@@ -13,16 +13,10 @@ import os
 import sys
 import time
 
-# The persistent XLA cache (as `make` sets it): env rollouts take a minute to compile.
-os.environ.setdefault(
-    "JAX_COMPILATION_CACHE_DIR",
-    os.path.join(
-        os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".jax_cache"
-    ),
-)
+from envs_mjx import ENV_NAMES as ENVS
+from envs_mjx import PRESET_NAMES as PRESETS
+from experiments.cli import parse_overrides
 
-ENVS = ("ball_circle", "ball_run", "car_run")
-PRESETS = ("original", "bsg14")
 DEFAULTS = {
     "env": "ball_run",
     "preset": "original",
@@ -48,51 +42,14 @@ DOCS = {
     "cache_dir": "cache directory (default: $SHRL_CACHE_DIR, else "
     "~/.cache/shrl_jax/cost_models)",
 }
-BOOLS = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
-
-
 def parse(argv: list[str]) -> dict:
-    import difflib
-
-    cfg = dict(DEFAULTS)
-    for arg in argv:
-        if arg in ("help", "-h", "--help"):
-            for k, v in DEFAULTS.items():
-                print(f"{k}={v}  # {DOCS[k]}")
-            sys.exit(0)
-        key, sep, value = arg.partition("=")
-        if not sep:
-            raise SystemExit(f"error: expected key=value, got {arg!r}")
-        if key not in DEFAULTS:
-            close = difflib.get_close_matches(key, DEFAULTS, n=3) or list(DEFAULTS)
-            raise SystemExit(
-                f"error: unknown option {key!r}; valid: {', '.join(close)}"
-            )
-        default = DEFAULTS[key]
-        if isinstance(default, bool):
-            if value.lower() not in BOOLS:
-                raise SystemExit(f"error: {key} must be true or false, got {value!r}")
-            value = BOOLS[value.lower()]
-        elif isinstance(default, int):
-            try:
-                value = int(value.replace("_", ""))
-            except ValueError:
-                raise SystemExit(
-                    f"error: {key} must be an integer, got {value!r}"
-                ) from None
-            if value < (0 if key == "seed" else 1):
-                raise SystemExit(f"error: {key} must be positive, got {value}")
-        cfg[key] = value
-    if cfg["env"] not in (*ENVS, "all"):
-        raise SystemExit(
-            f"error: unknown env {cfg['env']!r}; valid: {', '.join(ENVS)}, all"
-        )
-    if cfg["preset"] not in PRESETS:
-        raise SystemExit(
-            f"error: unknown preset {cfg['preset']!r}; valid: {', '.join(PRESETS)}"
-        )
-    if cfg["spawn"] not in ("env", "wide"):
-        raise SystemExit(f"error: unknown spawn {cfg['spawn']!r}; valid: env, wide")
+    cfg = parse_overrides(
+        argv, DEFAULTS, DOCS,
+        {"env": (*ENVS, "all"), "preset": PRESETS, "spawn": ("env", "wide")},
+    )
+    for key in ("samples", "eval_samples", "epochs"):
+        if cfg[key] < 1:
+            raise SystemExit(f"error: {key} must be at least 1, got {cfg[key]}")
     if cfg["samples"] < 512:
         raise SystemExit(
             f"error: samples must be >= 512 (one minibatch), got {cfg['samples']}"
