@@ -36,8 +36,11 @@ def _convert(key: str, value: str, default):
 
 
 def parse_overrides(argv: list[str], defaults: dict, docs: dict,
-                    choices: dict | None = None) -> dict:
-    """Parses `key=value` words over `defaults`; `help` prints every option and exits."""
+                    choices: dict | None = None, signed: tuple = ()) -> dict:
+    """Parses `key=value` words over `defaults`; `help` prints every option and exits.
+
+    Numbers must not be negative, except for the keys in `signed`.
+    """
     cfg = dict(defaults)
     choices = choices or {}
     for arg in argv:
@@ -52,7 +55,8 @@ def parse_overrides(argv: list[str], defaults: dict, docs: dict,
             close = difflib.get_close_matches(key, defaults, n=3) or list(defaults)
             raise SystemExit(f"error: unknown option {key!r}; valid: {', '.join(close)}")
         value = _convert(key, value, defaults[key])
-        if isinstance(value, (int, float)) and not isinstance(value, bool) and value < 0:
+        numeric = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if numeric and value < 0 and key not in signed:
             raise SystemExit(f"error: {key} must not be negative, got {value}")
         if isinstance(value, tuple) and any(v < 0 for v in value):
             raise SystemExit(f"error: {key} must not be negative, got {arg.partition('=')[2]}")

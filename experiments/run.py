@@ -23,9 +23,17 @@ from envs_mjx import ENV_NAMES, PRESET_NAMES
 from experiments.cli import parse_overrides
 from shrl_jax import configs
 from shrl_jax.probe_envs import PROBE_NAMES
-from shrl_jax.trainer import ALGOS, RUN_CONTROL_FIELDS, RunConfig, validate
+from shrl_jax.trainer import (
+    ALGOS,
+    RUN_CONTROL_FIELDS,
+    RunConfig,
+    run_defaults,
+    validate,
+)
 
 HELP_WORDS = ("help", "--help", "-h")
+SIGNED_KEYS = ("safety.threshold",)
+"""Options that may be negative (a threshold h < 0 keeps a margin from the wall)."""
 RUNS_DIR = "runs"
 """Where runs without out= go (relative to the working directory)."""
 
@@ -40,10 +48,14 @@ def parse(argv: list[str]) -> tuple[RunConfig, set[str], bool]:
     argv = [a for a in argv if a not in HELP_WORDS]
     values, docs = configs.flatten(RunConfig())
     choices = {"env": (*ENV_NAMES, *PROBE_NAMES), "algo": ALGOS, "preset": PRESET_NAMES}
-    parsed = parse_overrides(argv, values, docs, choices)
+    parsed = parse_overrides(argv, values, docs, choices, signed=SIGNED_KEYS)
     given = {a.partition("=")[0] for a in argv}
+    # algo= picks the algorithm's defaults for the env (e.g. TRPO's many envs per
+    # seed); the user's own keys win over them.
+    defaults = run_defaults(parsed["algo"], parsed["env"])
     cfg = configs.unflatten(
-        RunConfig(), {k: v for k, v in parsed.items() if k in given}
+        RunConfig(),
+        {**defaults, **{k: v for k, v in parsed.items() if k in given}},
     )
     if want_help:
         flat, _ = configs.flatten(cfg)

@@ -48,12 +48,18 @@ class ProbeEnv(Env):
     def reset(self, rng: jax.Array) -> State:
         key_obs, key_next = jax.random.split(rng)
         zero = jnp.zeros(())
-        metrics = {"cost": zero, "cost_continuous": zero}
+        metrics = {
+            "cost": zero,
+            "cost_continuous": zero,
+            "invalid_action": zero,
+            "physics_diverged": zero,
+        }
         info = {"probe_key": key_next, "constraints": jnp.zeros((2,))}
         return State(None, self._obs(key_obs), zero, zero, metrics, info)
 
     def step(self, state: State, action: jax.Array) -> State:
-        action = jnp.clip(action, -1.0, 1.0)
+        finite = jnp.all(jnp.isfinite(action))
+        action = jnp.where(finite, jnp.clip(action, -1.0, 1.0), 0.0)
         key_obs, key_next = jax.random.split(state.info["probe_key"])
         if self.kind == "bandit":
             reward = -jnp.sum((action - jnp.asarray(BANDIT_TARGET)) ** 2)
@@ -65,6 +71,8 @@ class ProbeEnv(Env):
         metrics = {
             "cost": (action[0] > 0.5).astype(jnp.float32),
             "cost_continuous": jnp.max(constraints),
+            "invalid_action": 1.0 - finite.astype(jnp.float32),
+            "physics_diverged": jnp.zeros(()),
         }
         info = {**state.info, "probe_key": key_next, "constraints": constraints}
         return state.replace(

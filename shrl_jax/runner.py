@@ -10,6 +10,8 @@ A run directory:
 
     config.json        the resolved config
     metrics.csv        one row per finished episode
+    train_metrics.csv  per seed and chunk, the chunk's means of every train/, loss/,
+                       safety/ (and algorithm-specific) metric
     checkpoints/       orbax checkpoints of the whole train state (replay buffers included)
     curve.png          return and cost vs env steps, mean and 95% CI over seeds (at the end)
     summary.json       written last: its presence marks the run complete
@@ -147,17 +149,49 @@ def _atomic_write(path: Path, text: str) -> None:
 
 
 def _truncate_metrics(path: Path, max_env_steps: int) -> None:
-    """Keeps the complete rows up to max_env_steps (rows after the checkpoint are redone)."""
+    """Keeps the complete rows up to max_env_steps (rows after the checkpoint are redone).
+
+    Works for metrics.csv and train_metrics.csv: both have env_steps in column 2 of a
+    header that fixes the number of columns.
+    """
     if not path.exists():
         return
-    keep = [",".join(CSV_COLUMNS)]
     with path.open() as f:
         lines = f.read().split("\n")
+    header = lines[0]
+    keep = [header]
+    n_cols = len(header.split(","))
     for line in lines[1:]:
         parts = line.split(",")
-        if len(parts) == len(CSV_COLUMNS) and int(parts[2]) <= max_env_steps:
+        if len(parts) == n_cols and int(parts[2]) <= max_env_steps:
             keep.append(line)
     _atomic_write(path, "\n".join(keep) + "\n")
+
+
+def diagnostic_keys(metrics: dict) -> list[str]:
+    """The non-episode metrics of a chunk (train/, loss/, safety/, ...), sorted."""
+    return sorted(k for k in metrics if not k.startswith("episode/"))
+
+
+def diagnostic_rows(
+    metrics: dict, keys: list[str], cfg: RunConfig, t_end: int, steps: int
+) -> list[list]:
+    """One train_metrics.csv row per seed: the means over the chunk's `steps` real steps.
+
+    A `loss/*` metric is zero on steps without an update (warm-up, schedules); its mean
+    is taken over the steps where it is non-zero, so a loss is not diluted by them.
+    """
+    rows = []
+    n_seeds = np.asarray(metrics[keys[0]]).shape[0] if keys else 0
+    for s in range(n_seeds):
+        row = [cfg.seed + s, math.ceil(t_end / cfg.chunk_iterations), t_end * cfg.num_envs]
+        for k in keys:
+            v = np.asarray(metrics[k])[s, :steps].reshape(steps, -1).mean(axis=1)
+            if k.startswith("loss/"):
+                v = v[v != 0]
+            row.append(_fmt(v.mean()) if v.size else "0")
+        rows.append(row)
+    return rows
 
 
 def read_metrics(path: Path) -> dict[str, np.ndarray]:
@@ -243,7 +277,7 @@ class Run:
 
         self.cfg, self.out, self.log = cfg, Path(out_dir), log
         self.env = make_env(cfg) if env is None else env
-        self.trainer = make_train(cfg, self.env)
+        self.trainer = make_train(cfg, self.env, log=log)
         self.mesh = seed_mesh(cfg.seeds)
         self.sharding = NamedSharding(self.mesh, P("seed"))
         self.dog = watchdog or Watchdog()
@@ -311,11 +345,13 @@ class Run:
         cfg = self.cfg
         keys = seed_keys(cfg)
         metrics_path = self.out / "metrics.csv"
+        diag_path = self.out / "train_metrics.csv"
         n_chunk = cfg.chunk_iterations
         if resume and self.ckpt.latest_step() is not None:
             state, t, train_s = self._restore(keys)
             if is_writer():
                 _truncate_metrics(metrics_path, t * cfg.num_envs)
+                _truncate_metrics(diag_path, t * cfg.num_envs)
             self.log(
                 f"resumed from checkpoint {self.ckpt.latest_step()} at "
                 f"{t * cfg.num_envs:,} env steps per seed"
@@ -351,11 +387,18 @@ class Run:
             metrics = self._gather(metrics)
             done_steps = min(n_chunk, cfg.iterations - t)
             rows = episode_rows(metrics, cfg, t, train_s, chunk_s)
+            keys = diagnostic_keys(metrics)
+            diag = diagnostic_rows(metrics, keys, cfg, t + done_steps, done_steps)
             if is_writer():
-                with metrics_path.open("a") as f:
-                    f.writelines(",".join(map(str, r)) + "\n" for r in rows)
-                    f.flush()
-                    os.fsync(f.fileno())
+                if not diag_path.exists():
+                    _atomic_write(
+                        diag_path, ",".join(["seed", "chunk", "env_steps", *keys]) + "\n"
+                    )
+                for path, lines in ((metrics_path, rows), (diag_path, diag)):
+                    with path.open("a") as f:
+                        f.writelines(",".join(map(str, r)) + "\n" for r in lines)
+                        f.flush()
+                        os.fsync(f.fileno())
             t += done_steps
             train_s += chunk_s
             self._save(index + 1, state, t, train_s)
@@ -381,9 +424,15 @@ class Run:
         if recent:
             r = np.array([[float(x[3]), float(x[4])] for x in recent])
             parts.append(f"return {r[:, 0].mean():+.2f} cost {r[:, 1].mean():.2f}")
-        updated = np.asarray(metrics["train/actor_updates"]).sum() > 0
-        if updated:
-            parts.append(f"critic loss {np.asarray(metrics['loss/critic']).mean():.4g}")
+        for k in sorted(k for k in metrics if k.startswith("loss/")):
+            v = np.asarray(metrics[k])
+            v = v[v != 0]
+            if v.size:
+                parts.append(f"{k[5:]} {v.mean():.4g}")
+        if "safety/correction" in metrics and cfg.algo.startswith("safe_"):
+            corr = np.asarray(metrics["safety/correction"]).mean()
+            frac = np.asarray(metrics["safety/intervened"]).mean()
+            parts.append(f"correction {corr:.3g} ({frac:.1%} of actions)")
         self.log(" | ".join(parts))
 
     def _finish(self, compile_s: float, train_s: float) -> dict:

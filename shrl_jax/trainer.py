@@ -1,4 +1,8 @@
-"""The scan-compiled off-policy trainer: env stepping, replay and TD3 updates in one scan step.
+"""The run config, the algorithm registry, and the scan-compiled TD3 / safe-TD3 trainer.
+
+`make_train(cfg, env)` dispatches on `cfg.algo` to the algorithm's builder
+(`ALGORITHMS`); a `safe_x` algorithm is `x` with an enabled `shrl_jax.shield.Shield`
+between its policy and the env. Every builder returns a `shrl_jax.rollout.Trainer`:
 
     trainer = make_train(cfg, env)
     state = jax.vmap(trainer.init)(keys)                 # SeedStates stacked over seeds
@@ -11,6 +15,9 @@ One trainer step (`trainer.step`, all seeds at once): one action in each of a se
 (`envs_mjx.wrappers.wrap_for_training`: truncation and fresh restarts), the transitions
 into the seed's replay buffer (bootstrapping from `info["final_obs"]` across a time-limit
 truncation, which is not terminal), and `updates_per_step` TD3 updates once warm-up is over.
+safe_td3 executes the shield's projection a* of the explored action and stores a* in the
+replay buffer: TD3 learns off-policy, so Q(s, a) must be fitted on the action that produced
+s'. (HIRO's low level stores the raw action instead; see shrl_jax.hiro.)
 
 Acting and learning are vmapped over seeds; the env steps every seed's envs as one flat
 batch (so the wrapper's restart `cond` keeps an unbatched predicate: under a seed vmap it
@@ -34,9 +41,16 @@ from flax import struct
 
 from envs_mjx.wrappers import wrap_for_training
 from shrl_jax import replay
+from shrl_jax import shield as shield_lib
+from shrl_jax.rollout import (
+    Trainer,
+    env_health_metrics,
+    episode_metrics,
+    make_loop,
+    step_envs,
+)
+from shrl_jax.shield import SafetyConfig, Shield
 from shrl_jax.td3 import TD3, TD3Config, TD3State, Transition
-
-ALGOS = ("td3",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,7 +60,7 @@ class RunConfig:
     env: str = "ball_run"
     """Task: ball_circle, ball_run, car_run (or a test probe: probe_bandit, probe_constant)."""
     algo: str = "td3"
-    """Algorithm: td3."""
+    """Algorithm: td3, safe_td3 (and see ALGOS)."""
     preset: str = "original"
     """Benchmark version of the task: original (the paper's) or bsg14 (PyPI 1.4.0)."""
     seed: int = 0
@@ -69,6 +83,8 @@ class RunConfig:
     """Replace an existing run directory."""
     td3: TD3Config = dataclasses.field(default_factory=TD3Config)
     """TD3 hyperparameters."""
+    safety: SafetyConfig = dataclasses.field(default_factory=SafetyConfig)
+    """The safety layer of the safe_* algorithms."""
 
     @property
     def iterations(self) -> int:
@@ -115,6 +131,20 @@ def validate(cfg: RunConfig) -> None:
         raise ValueError(f"td3.gamma must be in [0, 1], got {t.gamma}")
     if not 0.0 < t.tau <= 1.0:
         raise ValueError(f"td3.tau must be in (0, 1], got {t.tau}")
+    if cfg.algo not in ALGOS:
+        raise ValueError(f"unknown algo {cfg.algo!r}; valid: {', '.join(ALGOS)}")
+    if shield_lib.is_safe(cfg.algo):
+        import envs_mjx
+
+        if cfg.env not in envs_mjx.ENV_NAMES:
+            raise ValueError(
+                f"algo={cfg.algo} needs a task with a cost model, got env={cfg.env}; "
+                f"valid: {', '.join(envs_mjx.ENV_NAMES)}"
+            )
+    shield_lib.validate(cfg.safety)
+    spec = ALGORITHMS[shield_lib.base_algo(cfg.algo)]
+    if spec.validate is not None:
+        spec.validate(cfg)
 
 
 @struct.dataclass
@@ -128,20 +158,8 @@ class SeedState:
     key: jax.Array
 
 
-class Trainer(NamedTuple):
-    cfg: RunConfig
-    algo: TD3
-    init: Callable[[jax.Array], SeedState]
-    """init(key) -> one seed's state (vmap it over seed keys)."""
-    step: Callable[[SeedState, jax.Array], tuple[SeedState, dict]]
-    """step(states, t) -> (states, metrics) for all seeds at once (states batched)."""
-    chunk: Callable[[SeedState, jax.Array], tuple[SeedState, dict]]
-    train: Callable[..., tuple[SeedState, dict]]
-
-
-def make_train(cfg: RunConfig, env) -> Trainer:
-    """Builds the pure per-seed functions of a run of `cfg` on `env` (a brax Env)."""
-    validate(cfg)
+def make_td3_train(cfg: RunConfig, env, shield: Shield) -> Trainer:
+    """TD3 (and safe-TD3 with an enabled shield): pure per-seed functions of a run."""
     venv = wrap_for_training(env)
     algo = TD3(cfg.td3, env.observation_size, env.action_size)
     n_envs, n_upd = cfg.num_envs, cfg.td3.updates_per_step
@@ -189,20 +207,17 @@ def make_train(cfg: RunConfig, env) -> Trainer:
         key, k_act, k_learn = keys[:, 0], keys[:, 1], keys[:, 2]
         obs = s.env.obs  # [seed, env, obs]
         # ACT: uniform random during warm-up, then the policy plus exploration noise.
-        action = jax.lax.cond(
+        proposed = jax.lax.cond(
             t < warmup,
             lambda k: jax.vmap(lambda kk: algo.random_action(kk, (n_envs,)))(k),
             lambda k: jax.vmap(algo.explore)(s.agent, obs, k),
             k_act,
         )
-        # ENV STEP over the seeds' envs as one flat batch, so the wrapper's restart `cond`
-        # keeps an unbatched predicate. done = 1 on an episode's last step; obs is then
-        # the restart and info["final_obs"] the true next observation.
-        flat = jax.tree.map(
-            lambda x: x.reshape((n_seeds * n_envs,) + x.shape[2:]), s.env
-        )
-        nxt = venv.step(flat, action.reshape((n_seeds * n_envs, -1)))
-        nxt = jax.tree.map(lambda x: x.reshape((n_seeds, n_envs) + x.shape[1:]), nxt)
+        # SAFETY LAYER (safe_td3): execute and store the projection a*.
+        action, _, safety_m = shield.apply(obs, s.env.info["constraints"], proposed)
+        # ENV STEP. done = 1 on an episode's last step; obs is then the restart and
+        # info["final_obs"] the true next observation.
+        nxt = step_envs(venv, s.env, action)
         terminal = nxt.done * (1.0 - nxt.info["truncation"])
         transition = Transition(
             obs, action, nxt.reward, nxt.info["final_obs"], terminal
@@ -222,46 +237,54 @@ def make_train(cfg: RunConfig, env) -> Trainer:
             buffer,
             k_learn,
         )
-        ep = nxt.info["episode_metrics"]
         metrics = {
-            "episode/done": nxt.done,
-            "episode/return": ep["sum_reward"],
-            "episode/cost": ep["cost"],
-            "episode/cost_continuous": ep["cost_continuous"],
-            "episode/length": ep["length"],
+            **episode_metrics(nxt),
             "train/reward": jnp.mean(nxt.reward, axis=1),
+            **env_health_metrics(nxt),
             **learn_m,
+            **{k: jnp.mean(v, axis=1) for k, v in safety_m.items()},
         }
         return SeedState(env=nxt, agent=agent, buffer=buffer, key=key), metrics
 
-    def step(s: SeedState, t: jax.Array) -> tuple[SeedState, dict]:
-        """One trainer step of every seed (states batched over seeds) at global step `t`.
+    return make_loop(cfg, algo, init, real_step, total)
 
-        A no-op once t >= iterations (so chunks keep one shape to the end of the run).
-        Metrics: [seed, ...].
-        """
-        shapes = jax.eval_shape(real_step, s, t)[1]
 
-        def skip(s, t):
-            return s, jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+class AlgorithmSpec(NamedTuple):
+    """One registered algorithm (its safe_ variant shares it)."""
 
-        return jax.lax.cond(t < total, real_step, skip, s, t)
+    build: Callable[[RunConfig, Any, Shield], Trainer]
+    """build(cfg, env, shield) -> Trainer."""
+    run_defaults: Callable[[str], dict]
+    """run_defaults(env_name) -> dotted RunConfig keys that algo= sets (user keys win)."""
+    validate: Callable[[RunConfig], None] | None = None
+    """Raises ValueError (one line) for a bad config of this algorithm."""
 
-    def chunk(states: SeedState, t0: jax.Array) -> tuple[SeedState, dict]:
-        """`chunk_iterations` steps of every seed from step t0; metrics [seed, step, ...]."""
-        ts = t0 + jnp.arange(cfg.chunk_iterations, dtype=jnp.int32)
-        states, metrics = jax.lax.scan(step, states, ts)
-        return states, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), metrics)
 
-    def train(keys: jax.Array, states: SeedState | None = None, t0: int = 0):
-        """The rest of the run from step t0 in one scan (for tests and small runs)."""
-        if states is None:
-            states = jax.vmap(init)(keys)
-        ts = jnp.arange(t0, total, dtype=jnp.int32)
-        states, metrics = jax.lax.scan(step, states, ts)
-        return states, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), metrics)
+def _td3_run_defaults(env_name: str) -> dict:
+    return {}
 
-    return Trainer(cfg=cfg, algo=algo, init=init, step=step, chunk=chunk, train=train)
+
+ALGORITHMS: dict[str, AlgorithmSpec] = {
+    "td3": AlgorithmSpec(make_td3_train, _td3_run_defaults),
+}
+ALGOS: tuple[str, ...] = tuple(
+    name for base in ALGORITHMS for name in (base, shield_lib.SAFE_PREFIX + base)
+)
+"""Every algorithm name the CLI accepts: each registered one and its safe_ variant."""
+
+
+def run_defaults(algo: str, env_name: str) -> dict:
+    """The dotted RunConfig keys that `algo=` sets for `env=` (before the user's)."""
+    return ALGORITHMS[shield_lib.base_algo(algo)].run_defaults(env_name)
+
+
+def make_train(cfg: RunConfig, env, shield: Shield | None = None, log=None) -> Trainer:
+    """The trainer of `cfg` on `env` (a brax Env). The shield defaults to the one the
+    algorithm name asks for (`shield.make_shield`: safe_* loads the cost model)."""
+    validate(cfg)
+    if shield is None:
+        shield = shield_lib.make_shield(cfg, env, log=log)
+    return ALGORITHMS[shield_lib.base_algo(cfg.algo)].build(cfg, env, shield)
 
 
 def make_env(cfg: RunConfig):

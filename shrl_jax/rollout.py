@@ -1,0 +1,112 @@
+"""What every algorithm's trainer shares: the `Trainer` protocol, env stepping, episode
+metrics and the scan loop around an algorithm's step.
+
+An algorithm supplies two pure functions and gets a `Trainer` from `make_loop`:
+
+    init(key) -> one seed's state                     (the runner vmaps it over seed keys)
+    real_step(states, t) -> (states, metrics)         (all seeds at once, t unbatched)
+
+`t` is the trainer-step counter (one trainer step = one action in each of a seed's
+`cfg.num_envs` envs). It is shared by all seeds and never vmapped, so an algorithm's
+`cond`s on it (warm-up, update schedules) stay real branches under the seed vmap instead of
+selects that compute both sides.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class Trainer(NamedTuple):
+    cfg: Any
+    """The RunConfig."""
+    algo: Any
+    """The algorithm object (e.g. `shrl_jax.td3.TD3`), for tests and benchmarks."""
+    init: Callable[[jax.Array], Any]
+    """init(key) -> one seed's state (vmap it over seed keys)."""
+    step: Callable[[Any, jax.Array], tuple[Any, dict]]
+    """step(states, t) -> (states, metrics [seed, ...]) for all seeds (states batched)."""
+    chunk: Callable[[Any, jax.Array], tuple[Any, dict]]
+    """chunk(states, t0) -> cfg.chunk_iterations steps; metrics [seed, step, ...]."""
+    train: Callable[..., tuple[Any, dict]]
+    """train(keys, states=None, t0=0) -> the rest of the run in one scan (tests, small runs)."""
+
+
+def step_envs(venv, env_state, action: jax.Array):
+    """Steps every seed's envs as one flat batch: env_state [seed, env, ...], action
+    [seed, env, A] -> the next env state [seed, env, ...].
+
+    Flat, so that the training wrapper's restart `cond` keeps an unbatched predicate:
+    under a seed vmap it would become a select that runs the reset physics every step.
+    """
+    n_seeds, n_envs = action.shape[:2]
+    flat = jax.tree.map(lambda x: x.reshape((n_seeds * n_envs,) + x.shape[2:]), env_state)
+    nxt = venv.step(flat, action.reshape((n_seeds * n_envs,) + action.shape[2:]))
+    return jax.tree.map(lambda x: x.reshape((n_seeds, n_envs) + x.shape[1:]), nxt)
+
+
+def episode_metrics(nxt) -> dict:
+    """The per-episode metrics the runner writes to metrics.csv, each [seed, env].
+
+    Valid where `episode/done` is 1 (the step that ended an episode); brax's
+    EpisodeWrapper sums every env metric over the episode (the 0/1 cost and the
+    per-step maximum of the continuous constraints).
+    """
+    ep = nxt.info["episode_metrics"]
+    return {
+        "episode/done": nxt.done,
+        "episode/return": ep["sum_reward"],
+        "episode/cost": ep["cost"],
+        "episode/cost_continuous": ep["cost_continuous"],
+        "episode/length": ep["length"],
+    }
+
+
+def env_health_metrics(nxt) -> dict:
+    """Per seed: the fraction of this step's actions that were non-finite (the env
+    replaced them by zero) and of physics steps that diverged (the env kept the old
+    state). Jitted code cannot raise; these make such failures visible."""
+    return {
+        "train/invalid_action": jnp.mean(nxt.metrics["invalid_action"], axis=1),
+        "train/physics_diverged": jnp.mean(nxt.metrics["physics_diverged"], axis=1),
+    }
+
+
+def make_loop(
+    cfg,
+    algo,
+    init: Callable[[jax.Array], Any],
+    real_step: Callable[[Any, jax.Array], tuple[Any, dict]],
+    total_iterations: int,
+) -> Trainer:
+    """The `Trainer` around an algorithm's `init` and `real_step` (see the module doc).
+
+    `step` is a no-op once t >= total_iterations, so the last chunk keeps the shape of
+    the others; its metrics are then zeros (episode/done 0: no rows are written).
+    """
+
+    def step(states, t: jax.Array):
+        shapes = jax.eval_shape(real_step, states, t)[1]
+
+        def skip(states, t):
+            return states, jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+
+        return jax.lax.cond(t < total_iterations, real_step, skip, states, t)
+
+    def chunk(states, t0: jax.Array):
+        ts = t0 + jnp.arange(cfg.chunk_iterations, dtype=jnp.int32)
+        states, metrics = jax.lax.scan(step, states, ts)
+        return states, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), metrics)
+
+    def train(keys: jax.Array, states=None, t0: int = 0):
+        if states is None:
+            states = jax.vmap(init)(keys)
+        ts = jnp.arange(t0, total_iterations, dtype=jnp.int32)
+        states, metrics = jax.lax.scan(step, states, ts)
+        return states, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), metrics)
+
+    return Trainer(cfg=cfg, algo=algo, init=init, step=step, chunk=chunk, train=train)

@@ -1,0 +1,171 @@
+"""The safety layer between a policy and the env, shared by every `safe_*` algorithm.
+
+A `Shield` holds a task's learned linear cost model (paper eq. 2, `shrl_jax.cost_model`)
+and projects each proposed action onto the actions whose predicted next constraint
+values stay at or under the threshold h (paper eq. 3, `shrl_jax.safety_layer`)::
+
+    a* = clip(argmin_x 1/2 ||x - a||^2  s.t.  c_i(s) + g_i(s)^T x <= h,  -1, 1)
+    correction = ||a - a*||                            (paper sec. 4.3, eq. 4)
+
+Bounds: the projection itself ignores the action bounds; the executed action is then
+clipped to the env's [-1, 1] (the env would clip it anyway). Clipping can re-violate a
+linearised constraint; that is rare (the projection moves actions toward the inside of
+the box for the walls' gradients) and counted in `safety/clip_violation` rather than
+solved for, because adding the 2A bound rows to the QP would grow it from 2^K to
+2^(K+2A) candidate active sets. The correction is measured to the executed action.
+
+`make_shield(cfg, env)` gives an enabled shield for algorithm names `safe_*` (the cost
+model comes from the orbax cache of `cost_model.load_or_train`, trained on first use)
+and a disabled one otherwise, which passes actions through with correction 0 and
+the same metric keys, so every algorithm's metrics have one layout.
+
+The default cost model is not the paper's (``drift=False, spawn="env"``) but
+``drift=True, spawn="wide"``: measured on held-out transitions near the walls
+(|c| < 0.1), the paper's model agrees with the sign of the next constraint value only
+as often as "c' = c" does (91-94% on the ball tasks), because eq. 2 has no term for
+the velocity's drift, and its car data never reaches a wall (random actions from the
+car's start do not get there). With the drift term and data episodes started across
+the walls the agreement is 99.0-99.9% (README, "Cost models"). The paper's model is
+`safety.cost_model.drift=false safety.cost_model.spawn=env`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from shrl_jax import safety_layer
+from shrl_jax.cost_model import CostModel, CostModelConfig
+
+SAFE_PREFIX = "safe_"
+
+
+@dataclasses.dataclass(frozen=True)
+class SafetyConfig:
+    """The safety layer of the safe_* algorithms (paper sec. 4.2)."""
+
+    threshold: float = 0.0
+    """h: every predicted next constraint value must stay <= h (0: at the wall)."""
+    cost_model: CostModelConfig = dataclasses.field(
+        default_factory=lambda: CostModelConfig(drift=True, spawn="wide")
+    )
+    """The task's cost model (cached per config). Default drift+wide spawn, see below."""
+    cache_dir: str = ""
+    """Cost-model cache folder ("": the default, see cost_model.default_cache_dir)."""
+
+
+def is_safe(algo: str) -> bool:
+    return algo.startswith(SAFE_PREFIX)
+
+
+def base_algo(algo: str) -> str:
+    """'safe_hiro' -> 'hiro'; 'td3' -> 'td3'."""
+    return algo[len(SAFE_PREFIX) :] if is_safe(algo) else algo
+
+
+def validate(cfg: SafetyConfig) -> None:
+    """Raises ValueError (one line) for a bad safety config."""
+    cfg.cost_model.validate()
+
+
+class Shield(NamedTuple):
+    """A (possibly disabled) safety layer; `apply` is pure and works on any batch shape."""
+
+    model: CostModel | None
+    """The cost model (None: disabled)."""
+    params: Any
+    """Its parameters (closed over as constants by the compiled trainer)."""
+    threshold: float = 0.0
+    action_size: int = 2
+
+    @property
+    def enabled(self) -> bool:
+        return self.model is not None
+
+    @classmethod
+    def disabled(cls, action_size: int) -> Shield:
+        return cls(model=None, params=None, threshold=0.0, action_size=action_size)
+
+    def apply(
+        self, obs: jax.Array, constraints: jax.Array, action: jax.Array
+    ) -> tuple[jax.Array, jax.Array, dict]:
+        """(executed action [..., A], correction [...], metrics) for obs [..., O],
+        constraints [..., K] (c(s) of the state acted in) and action [..., A].
+
+        Metrics are per action, shaped like `correction` [...] (average them over the
+        env axis for a per-seed metric): `safety/correction`, `safety/intervened` (1 where
+        the action was changed), `safety/infeasible` (1 where no action satisfies every
+        linearised constraint and the projection's penalty fall-back was used),
+        `safety/clip_violation` (1 where clipping to [-1, 1] re-violated a predicted
+        constraint).
+        """
+        batch = action.shape[:-1]
+        if not self.enabled:
+            zero = jnp.zeros(batch, jnp.float32)
+            return action, zero, self._metrics(zero, zero, zero, zero)
+
+        def one(o, c, a):
+            g, b = self.model.apply(self.params, o)
+            c_pred = c + b  # the drift term (zero unless the model learned one)
+            h = jnp.full(c.shape, self.threshold, jnp.float32)
+            info = safety_layer.project_with_info(a, c_pred, g, h)
+            executed = jnp.clip(info.safe_action, -1.0, 1.0)
+            violated = jnp.any(c_pred + g @ executed > h + 1e-6)
+            return executed, info.feasible, violated
+
+        flat = lambda x: x.reshape((-1,) + x.shape[len(batch) :])
+        executed, feasible, violated = jax.vmap(one)(
+            flat(obs), flat(constraints), flat(action)
+        )
+        executed = executed.reshape(action.shape)
+        correction = jnp.linalg.norm(action - executed, axis=-1)
+        intervened = (correction > 0).astype(jnp.float32)
+        infeasible = 1.0 - feasible.reshape(batch).astype(jnp.float32)
+        # A violation is only counted where the constraints were feasible at all.
+        clip_violation = violated.reshape(batch).astype(jnp.float32) * (1.0 - infeasible)
+        return executed, correction, self._metrics(
+            correction, intervened, infeasible, clip_violation
+        )
+
+    @staticmethod
+    def _metrics(correction, intervened, infeasible, clip_violation) -> dict:
+        return {
+            "safety/correction": correction,
+            "safety/intervened": intervened,
+            "safety/infeasible": infeasible,
+            "safety/clip_violation": clip_violation,
+        }
+
+
+def make_shield(cfg, env, log=None) -> Shield:
+    """The shield of a run config: enabled for `safe_*` algorithms, else disabled.
+
+    Raises ValueError for a safe algorithm on an env without constraints (the probes).
+    """
+    if not is_safe(cfg.algo):
+        return Shield.disabled(env.action_size)
+    from shrl_jax.cost_model import load_or_train
+
+    import envs_mjx
+
+    if cfg.env not in envs_mjx.ENV_NAMES:
+        raise ValueError(
+            f"algo={cfg.algo} needs a task with constraints, got env={cfg.env}; "
+            f"valid: {', '.join(envs_mjx.ENV_NAMES)}"
+        )
+    trained = load_or_train(
+        cfg.env,
+        cfg.preset,
+        cfg.safety.cost_model,
+        cache_dir=cfg.safety.cache_dir or None,
+        log=log,
+    )
+    return Shield(
+        model=trained.model,
+        params=trained.params,
+        threshold=float(cfg.safety.threshold),
+        action_size=env.action_size,
+    )
