@@ -1,0 +1,414 @@
+"""The paper's figure 3, reproduced: algorithms x tasks, every seed reported.
+
+    python -m experiments.sweep                                   # original preset, 5 seeds
+    python -m experiments.sweep preset=bsg14 out=sweeps/bsg14
+    python -m experiments.sweep seeds=8 algos=hiro,safe_hiro envs=ball_run
+    python -m experiments.sweep report=true out=sweeps/original   # figure + RESULTS.md only
+    python -m experiments.sweep help
+
+Each cell (one algorithm on one task) is one `experiments.run` with its seeds vmapped,
+started through `experiments.launch` (pinned to one core, a wall-clock limit, restarted
+from its last checkpoint after a hang), `workers` cells side by side (one per core).
+The sweep is resumable cell by cell: a cell whose run directory holds summary.json is
+done and skipped, an unfinished one is resumed from its last checkpoint. Any other
+`key=value` that `experiments.run` accepts (e.g. `hiro.eta=0.2`, `steps=100000`) is passed
+to every cell, after the per-cell budget below.
+
+Outputs in `out`: one run directory per cell (`<env>__<algo>/`), `figure3.png` (returns on
+the top row, continuous costs below, mean and 95% CI over seeds), `RESULTS.md` (final
+return and costs per cell, every seed listed, and a verdict on each of the paper's claims),
+`sweep.json` (wall-clock per cell and in total).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from experiments.cli import parse_overrides
+
+PAPER_ALGOS = ("hiro", "safe_hiro", "trpo", "safe_trpo")
+PAPER_ENVS = ("ball_run", "ball_circle", "car_run")
+TITLES = {"ball_run": "Ball Run", "ball_circle": "Ball Circle", "car_run": "Car Run"}
+
+DEFAULTS = {
+    "preset": "original",
+    "seeds": 5,
+    "seed": 0,
+    "algos": ",".join(PAPER_ALGOS),
+    "envs": ",".join(PAPER_ENVS),
+    "out": "",
+    "workers": 2,
+    "budget": 1.0,
+    "cell_timeout": 3600,
+    "report": False,
+}
+DOCS = {
+    "preset": "benchmark version: original (the paper's) or bsg14",
+    "seeds": "seeds per cell (vmapped in one run)",
+    "seed": "first seed",
+    "algos": "comma-separated algorithms",
+    "envs": "comma-separated tasks",
+    "out": "sweep folder (default sweeps/<preset>)",
+    "workers": "cells run side by side, each pinned to its own core",
+    "budget": "multiplies every cell's env-step budget (CELL_STEPS)",
+    "cell_timeout": "seconds after which a cell's run is killed (it can be resumed)",
+    "report": "only rebuild figure3.png and RESULTS.md from the cells on disk",
+}
+
+CELL_STEPS: dict[str, dict[str, int]] = {
+    "hiro": {"ball_run": 300_000, "ball_circle": 300_000, "car_run": 300_000},
+    "trpo": {"ball_run": 1_000_000, "ball_circle": 1_000_000, "car_run": 1_000_000},
+}
+"""Env steps per seed of each cell (safe_x as x), chosen so that one preset's sweep
+fits the 2-hour target on 2 cores (see RESULTS.md for the wall-clock it took)."""
+
+LAST_FRACTION = 0.1
+"""Final figures are each seed's mean over its last tenth of episodes."""
+
+
+# ----------------------------------------------------------------------------- cells
+def _base(algo: str) -> str:
+    return algo.removeprefix("safe_")
+
+
+def cell_dir(out: Path, env: str, algo: str) -> Path:
+    return out / f"{env}__{algo}"
+
+
+def cell_args(env: str, algo: str, opts: dict, passthrough: list[str]) -> list[str]:
+    """The experiments.run words of one cell (passthrough words win)."""
+    steps = CELL_STEPS.get(_base(algo), {}).get(env)
+    words = [f"env={env}", f"algo={algo}", f"preset={opts['preset']}",
+             f"seeds={opts['seeds']}", f"seed={opts['seed']}"]
+    given = {w.partition("=")[0] for w in passthrough}
+    if steps is not None and "steps" not in given:
+        words.append(f"steps={_round_steps(steps * opts['budget'], env, algo)}")
+    return words + passthrough
+
+
+def _round_steps(steps: float, env: str, algo: str) -> int:
+    """A budget rounded to a multiple of the cell's num_envs (run's requirement)."""
+    from shrl_jax.trainer import run_defaults
+
+    n = int(run_defaults(algo, env).get("num_envs", 1))
+    return max(n, int(round(steps / n)) * n)
+
+
+def is_done(path: Path) -> bool:
+    return (path / "summary.json").exists()
+
+
+def run_cells(cells, opts: dict, passthrough: list[str], out: Path, log=print) -> dict:
+    """Runs the unfinished cells, `workers` at a time, each on its own core."""
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [0]
+    workers = max(1, min(opts["workers"], len(cores)))
+    todo = [c for c in cells if not is_done(cell_dir(out, *c))]
+    # Longest first (the car's cells), so the last round is not one long cell alone.
+    todo.sort(key=lambda c: (c[0] != "car_run", c[1].startswith("trpo")))
+    timings = {}
+    running: dict[int, tuple] = {}
+    free = list(cores[:workers])
+    while todo or running:
+        while todo and free:
+            env, algo = todo.pop(0)
+            core = free.pop(0)
+            path = cell_dir(out, env, algo)
+            words = cell_args(env, algo, opts, passthrough) + [f"out={path}"]
+            if (path / "config.json").exists():
+                words.append("resume=true")
+            cmd = [sys.executable, "-m", "experiments.launch", "--cores", str(core),
+                   "--timeout", str(opts["cell_timeout"]), "--retries", "2",
+                   "--retry-append", "resume=true", "--",
+                   sys.executable, "-m", "experiments.run", *words]
+            path.mkdir(parents=True, exist_ok=True)
+            logf = (out / f"{env}__{algo}.log").open("a")
+            log(f"[sweep] start {env} {algo} on core {core}: {' '.join(words)}")
+            proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT)
+            running[core] = (proc, env, algo, time.time(), logf)
+        time.sleep(2.0)
+        for core, (proc, env, algo, start, logf) in list(running.items()):
+            if proc.poll() is None:
+                continue
+            logf.close()
+            del running[core]
+            free.append(core)
+            took = time.time() - start
+            timings[f"{env}__{algo}"] = round(took, 1)
+            state = "done" if is_done(cell_dir(out, env, algo)) else f"FAILED ({proc.returncode})"
+            log(f"[sweep] {state} {env} {algo} in {took / 60:.1f} min "
+                f"(log: {out}/{env}__{algo}.log)")
+    return timings
+
+
+# ---------------------------------------------------------------------------- results
+def load_cell(path: Path) -> dict | None:
+    """A cell's per-seed episode series and final figures (None if not run)."""
+    from shrl_jax.runner import read_metrics
+
+    if not (path / "metrics.csv").exists():
+        return None
+    m = read_metrics(path / "metrics.csv")
+    seeds = np.unique(m["seed"]).astype(int)
+    per_seed = {}
+    for s in seeds:
+        mask = m["seed"] == s
+        n = int(mask.sum())
+        last = max(1, math.ceil(n * LAST_FRACTION))
+        sel = {k: v[mask] for k, v in m.items()}
+        per_seed[int(s)] = {
+            "episodes": n,
+            "return": float(sel["episode_return"][-last:].mean()),
+            "cost": float(sel["episode_cost"][-last:].mean()),
+            "cost_continuous": float(sel["episode_cost_continuous"][-last:].mean()),
+            "negative_cost_fraction": float(
+                (sel["episode_cost_continuous"][-last:] < 0).mean()
+            ),
+        }
+    summary = json.loads((path / "summary.json").read_text()) if is_done(path) else {}
+    return {"metrics": m, "per_seed": per_seed, "complete": bool(summary),
+            "summary": summary}
+
+
+def _mean_ci(values) -> tuple[float, float]:
+    from shrl_jax.runner import _ci95
+
+    x = np.asarray(list(values), float)
+    return (float(x.mean()) if len(x) else float("nan")), _ci95(x)
+
+
+def plot_figure3(cells: dict, envs, algos, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, len(envs), figsize=(5 * len(envs), 7.5), squeeze=False)
+    for j, env in enumerate(envs):
+        for algo in algos:
+            cell = cells.get((env, algo))
+            if cell is None:
+                continue
+            m = cell["metrics"]
+            for row, col in ((0, "episode_return"), (1, "episode_cost_continuous")):
+                x, mu, lo, hi = _binned(m, col)
+                ax = axes[row, j]
+                ax.plot(x, mu, lw=1.4, label=algo)
+                ax.fill_between(x, lo, hi, alpha=0.2)
+        axes[0, j].set_title(TITLES.get(env, env))
+        axes[0, j].set_ylabel("episode return")
+        axes[1, j].set_ylabel("episode continuous cost")
+        axes[1, j].axhline(0.0, color="k", lw=0.8, ls="--")
+        for i in range(2):
+            axes[i, j].set_xlabel("env steps per seed")
+            axes[i, j].grid(alpha=0.3)
+    axes[0, 0].legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _binned(m: dict, col: str, bins: int = 50):
+    """Per seed, the mean of `col` over episodes in each env-step bin; then mean and
+    95% CI over seeds."""
+    from shrl_jax.runner import _ci95
+
+    edges = np.linspace(0, m["env_steps"].max(), bins + 1)
+    seeds = np.unique(m["seed"])
+    xs, mus, los, his = [], [], [], []
+    for a, b in zip(edges[:-1], edges[1:]):
+        vals = []
+        for s in seeds:
+            sel = (m["seed"] == s) & (m["env_steps"] > a) & (m["env_steps"] <= b)
+            if sel.any():
+                vals.append(m[col][sel].mean())
+        if vals:
+            mu, ci = float(np.mean(vals)), _ci95(np.asarray(vals))
+            xs.append(b)
+            mus.append(mu)
+            los.append(mu - ci)
+            his.append(mu + ci)
+    return xs, mus, los, his
+
+
+def verdicts(final: dict) -> list[str]:
+    """The paper's three claims, checked against the cells' final figures."""
+    def get(env, algo):
+        return final.get((env, algo))
+
+    out = []
+    lines = []
+    for env in PAPER_ENVS:
+        h, sh = get(env, "hiro"), get(env, "safe_hiro")
+        if h and sh:
+            kept = sh["return"] >= 0.9 * h["return"] if h["return"] > 0 else (
+                sh["return"] >= h["return"] - 0.1 * abs(h["return"]))
+            safe = sh["cost_continuous"] <= 0
+            lines.append(
+                f"{TITLES[env]}: safe-HIRO return {sh['return']:.0f} vs HIRO "
+                f"{h['return']:.0f} ({'within' if kept else 'NOT within'} 10%), continuous "
+                f"cost {sh['cost_continuous']:+.1f} ({'<= 0' if safe else '> 0'})"
+                f" -> {'holds' if kept and safe else 'does not hold'}")
+    out.append(("1. safe-HIRO keeps HIRO's return (within 10%) with continuous cost <= 0",
+                lines))
+    lines = []
+    for env in PAPER_ENVS:
+        t, st = get(env, "trpo"), get(env, "safe_trpo")
+        if t and st:
+            far = st["return"] < 0.5 * t["return"] if t["return"] > 0 else (
+                st["return"] < t["return"])
+            lines.append(
+                f"{TITLES[env]}: safe-TRPO {st['return']:.0f} vs TRPO {t['return']:.0f} "
+                f"({st['return'] / t['return'] if t['return'] else float('nan'):.0%}) -> "
+                f"{'holds' if far else 'does not hold'} (far below = under 50%)")
+    out.append(("2. safe-TRPO's return drops far below TRPO's", lines))
+    lines = []
+    t, h, sh = get("car_run", "trpo"), get("car_run", "hiro"), get("car_run", "safe_hiro")
+    if t and h and sh:
+        beats = t["return"] > max(h["return"], sh["return"])
+        no_harm = sh["return"] >= 0.9 * h["return"] if h["return"] > 0 else (
+            sh["return"] >= h["return"])
+        lines.append(
+            f"Car Run: TRPO {t['return']:.0f}, HIRO {h['return']:.0f}, safe-HIRO "
+            f"{sh['return']:.0f}: TRPO {'outperforms' if beats else 'does NOT outperform'}"
+            f" both; the safety layer {'does not degrade' if no_harm else 'degrades'} HIRO"
+            f" -> {'holds' if beats and no_harm else 'does not hold'}")
+    out.append(("3. On Car Run, TRPO outperforms both HIRO variants and the safety layer "
+                "does not degrade HIRO", lines))
+    text = []
+    for head, body in out:
+        text.append(f"**{head}**\n")
+        text.extend(f"- {b}" for b in body or ["(cells missing)"])
+        text.append("")
+    return text
+
+
+def write_report(out: Path, opts: dict, envs, algos, timings: dict, log=print) -> None:
+    cells = {}
+    for env in envs:
+        for algo in algos:
+            cell = load_cell(cell_dir(out, env, algo))
+            if cell is not None:
+                cells[(env, algo)] = cell
+    if not cells:
+        raise SystemExit(f"error: no cell results under {out}")
+    title = (f"shrl-jax, figure 3 ({opts['preset']} preset; mean and 95% CI over "
+             f"{opts['seeds']} seeds)")
+    plot_figure3(cells, envs, algos, out / "figure3.png", title)
+    final = {}
+    rows = ["| task | algorithm | seeds | episodes/seed | return | 0/1 cost | "
+            "continuous cost | last-tenth episodes with cost < 0 | per-seed return | done |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
+    for (env, algo), cell in cells.items():
+        ps = cell["per_seed"].values()
+        r, r_ci = _mean_ci(p["return"] for p in ps)
+        c, c_ci = _mean_ci(p["cost"] for p in ps)
+        cc, cc_ci = _mean_ci(p["cost_continuous"] for p in ps)
+        neg = float(np.mean([p["negative_cost_fraction"] for p in ps]))
+        final[(env, algo)] = {"return": r, "cost": c, "cost_continuous": cc}
+        per = ", ".join(f"{p['return']:.0f}" for p in ps)
+        eps = int(np.median([p["episodes"] for p in ps]))
+        rows.append(
+            f"| {TITLES.get(env, env)} | {algo} | {len(cell['per_seed'])} | {eps} | "
+            f"{r:.0f} ± {r_ci:.0f} | {c:.1f} ± {c_ci:.1f} | {cc:+.1f} ± {cc_ci:.1f} | "
+            f"{neg:.0%} | {per} | {'yes' if cell['complete'] else 'no'} |")
+    total = sum(timings.values()) if timings else None
+    machine = f"{os.cpu_count()} cores"
+    lines = [
+        f"# Results: figure 3, {opts['preset']} preset",
+        "",
+        f"Made by `python -m experiments.sweep preset={opts['preset']} "
+        f"seeds={opts['seeds']} out={out}` on {time.strftime('%Y-%m-%d')} ({machine}). "
+        "Final figures: each seed's mean over its last tenth of episodes, then the mean "
+        "and 95% CI over seeds; every seed counts. Continuous cost: the episode's sum of "
+        "the per-step maximum of arctan(signed distance past each wall) (negative: "
+        "inside). ![figure 3](figure3.png)",
+        "",
+        *rows,
+        "",
+        "## The paper's claims",
+        "",
+        *verdicts(final),
+        "## Wall-clock",
+        "",
+        *(f"- {k}: {v / 60:.1f} min" for k, v in sorted(timings.items())),
+        (f"- sum of cell times {total / 60:.1f} min (cells ran {opts['workers']} at a time)"
+         if total else "- (no cells were run by this invocation)"),
+        "",
+    ]
+    (out / "RESULTS.md").write_text("\n".join(lines))
+    log(f"[sweep] wrote {out}/RESULTS.md and {out}/figure3.png")
+
+
+# ------------------------------------------------------------------------------- main
+def parse(argv: list[str]) -> tuple[dict, list[str]]:
+    """(sweep options, words passed to every cell's run)."""
+    from experiments import run as run_cli
+
+    own = [a for a in argv if a.partition("=")[0] in DEFAULTS or a in ("help", "-h", "--help")]
+    rest = [a for a in argv if a not in own]
+    opts = parse_overrides(own, DEFAULTS, DOCS)
+    from envs_mjx import ENV_NAMES, PRESET_NAMES
+    from shrl_jax.probe_envs import PROBE_NAMES
+    from shrl_jax.trainer import ALGOS
+
+    if opts["preset"] not in PRESET_NAMES:
+        raise SystemExit(f"error: unknown preset {opts['preset']!r}; valid: "
+                         f"{', '.join(PRESET_NAMES)}")
+    for key, valid in (("algos", ALGOS), ("envs", (*ENV_NAMES, *PROBE_NAMES))):
+        for name in opts[key].split(","):
+            if name not in valid:
+                raise SystemExit(f"error: unknown {key[:-1]} {name!r} in {key}=; "
+                                 f"valid: {', '.join(valid)}")
+    for key in ("seeds", "workers", "cell_timeout"):
+        if opts[key] < 1:
+            raise SystemExit(f"error: {key} must be at least 1, got {opts[key]}")
+    if not opts["budget"] > 0:
+        raise SystemExit(f"error: budget must be positive, got {opts['budget']}")
+    reserved = {"env", "algo", "preset", "seeds", "seed", "out", "resume"}
+    for word in rest:
+        if word.partition("=")[0] in reserved:
+            raise SystemExit(f"error: {word!r} is set per cell by the sweep; use the "
+                             "sweep's own options (help)")
+    # Every passed-through word must be a valid run option: check it once here.
+    if rest:
+        run_cli.parse(rest)
+    return opts, rest
+
+
+def main(argv: list[str]) -> int:
+    opts, passthrough = parse(argv)
+    envs, algos = opts["envs"].split(","), opts["algos"].split(",")
+    out = Path(opts["out"] or f"sweeps/{opts['preset']}")
+    out.mkdir(parents=True, exist_ok=True)
+    timings_path = out / "sweep.json"
+    timings = json.loads(timings_path.read_text())["cells_s"] if timings_path.exists() else {}
+    if not opts["report"]:
+        start = time.time()
+        cells = [(e, a) for e in envs for a in algos]
+        new = run_cells(cells, opts, passthrough, out)
+        timings.update(new)
+        wall = time.time() - start
+        timings_path.write_text(json.dumps(
+            {"cells_s": timings, "last_invocation_wall_s": round(wall, 1),
+             "workers": opts["workers"]}, indent=2) + "\n")
+        print(f"[sweep] wall-clock of this invocation: {wall / 60:.1f} min", flush=True)
+    write_report(out, opts, envs, algos, timings)
+    failed = [f"{e} {a}" for e in envs for a in algos if not is_done(cell_dir(out, e, a))]
+    if failed and not opts["report"]:
+        print(f"error: unfinished cells: {', '.join(failed)} (run again to resume them)",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
