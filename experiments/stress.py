@@ -1,6 +1,11 @@
-"""Stress test for XLA CPU hangs: many short vmapped MJX rollouts, each in a fresh process.
+"""Stress test for XLA CPU hangs: many short vmapped MJX rollouts and trainer chunks.
 
     python -m experiments.stress [runs=20] [reps=10] [pin=true] [parallel=2] [task=ball_run]
+                                 [workload=mixed]
+
+`workload=rollout` executes a batched random-action rollout, `trainer` a chunk of the
+TD3 trainer (env stepping, replay and updates of 4 vmapped seeds), `mixed` alternates
+the two between processes (the default).
 
 Each run is a new Python process that compiles (from the persistent cache) and executes a
 batched rollout `reps` times, each execution under the watchdog (shrl_jax.watchdog); the
@@ -20,7 +25,8 @@ import time
 from experiments.cli import parse_overrides
 
 DEFAULTS = {"runs": 20, "reps": 10, "pin": True, "parallel": 2, "task": "ball_run", "batch": 256,
-            "steps": 200, "timeout": 900, "record": False}
+            "steps": 200, "timeout": 900, "record": False, "workload": "mixed"}
+WORKLOADS = ("rollout", "trainer", "mixed")
 DOCS = {
     "runs": "number of fresh processes to run",
     "reps": "rollout executions per process, each under the watchdog",
@@ -31,7 +37,40 @@ DOCS = {
     "steps": "env steps per rollout execution",
     "timeout": "seconds after which a process counts as hung",
     "record": "write the result into BENCHMARKS.md",
+    "workload": "what each execution runs: rollout, trainer (a TD3 trainer chunk) or mixed",
 }
+
+
+def _trainer_program(task: str, steps: int):
+    """A compiled TD3 trainer chunk of 4 seeds x 4 envs, with its first state."""
+    import jax
+
+    from shrl_jax.runner import sharded_chunk, seed_mesh
+    from shrl_jax.td3 import TD3Config
+    from shrl_jax.trainer import RunConfig, make_env, make_train, seed_keys
+
+    cfg = RunConfig(env=task, seeds=4, num_envs=4, steps=4 * steps * 100, chunk_steps=4 * steps,
+                    td3=TD3Config(warmup_steps=64, batch_size=128))
+    trainer = make_train(cfg, make_env(cfg))
+    chunk = sharded_chunk(trainer, seed_mesh(cfg.seeds))
+    state = jax.jit(jax.vmap(trainer.init))(seed_keys(cfg))
+    return chunk, state
+
+
+def _once_trainer(task: str, steps: int, reps: int) -> None:
+    import jax
+    import jax.numpy as jnp
+
+    from shrl_jax.watchdog import Watchdog
+
+    dog = Watchdog(first_deadline_s=60, factor=20, min_deadline_s=30)
+    with dog.guard("compile", deadline_s=600):
+        chunk, state = _trainer_program(task, steps)
+        compiled = chunk.lower(state, jnp.int32(0)).compile()
+    for i in range(reps):
+        with dog.guard(f"trainer chunk {i}"):
+            state, m = compiled(state, jnp.int32(i * steps))
+            jax.block_until_ready(m)
 
 
 def _once(task: str, batch: int, steps: int, reps: int) -> None:
@@ -71,7 +110,13 @@ def main(argv: list[str]) -> int:
     if argv[:1] == ["_once"]:
         _once(argv[1], int(argv[2]), int(argv[3]), int(argv[4]))
         return 0
+    if argv[:1] == ["_once_trainer"]:
+        _once_trainer(argv[1], int(argv[3]), int(argv[4]))
+        return 0
     cfg = parse_overrides(argv, DEFAULTS, DOCS)
+    if cfg["workload"] not in WORKLOADS:
+        raise SystemExit(f"error: unknown workload {cfg['workload']!r}; valid: "
+                         f"{', '.join(WORKLOADS)}")
     cores = sorted(os.sched_getaffinity(0))
     running: list[tuple[subprocess.Popen, float]] = []
     counts = {"ok": 0, "hang": 0, "error": 0}
@@ -79,8 +124,14 @@ def main(argv: list[str]) -> int:
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     while started < cfg["runs"] or running:
         while started < cfg["runs"] and len(running) < cfg["parallel"]:
-            cmd = [sys.executable, "-m", "experiments.stress", "_once", cfg["task"],
-                   str(cfg["batch"]), str(cfg["steps"]), str(cfg["reps"])]
+            kind = cfg["workload"]
+            if kind == "mixed":
+                kind = ("rollout", "trainer")[started % 2]
+            entry = "_once" if kind == "rollout" else "_once_trainer"
+            # A trainer chunk runs 1/4 of the rollout's steps (its updates dominate).
+            steps = cfg["steps"] if kind == "rollout" else max(1, cfg["steps"] // 4)
+            cmd = [sys.executable, "-m", "experiments.stress", entry, cfg["task"],
+                   str(cfg["batch"]), str(steps), str(cfg["reps"])]
             if cfg["pin"]:
                 cmd = ["taskset", "-c", str(cores[started % len(cores)]), *cmd]
             running.append((subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL,
@@ -102,8 +153,10 @@ def main(argv: list[str]) -> int:
                     print(proc.stderr.read()[-2000:], file=sys.stderr)
                 running.remove((proc, start))
     elapsed = time.time() - t0
-    line = (f"{cfg['runs']} processes x {cfg['reps']} executions of a {cfg['task']} rollout "
-            f"(batch {cfg['batch']}, {cfg['steps']} steps; pin={cfg['pin']}, "
+    what = {"rollout": "rollout", "trainer": "TD3 trainer chunk",
+            "mixed": "rollout or TD3 trainer chunk (alternating by process)"}[cfg["workload"]]
+    line = (f"{cfg['runs']} processes x {cfg['reps']} executions of a {cfg['task']} {what} "
+            f"(rollout batch {cfg['batch']}, {cfg['steps']} steps; pin={cfg['pin']}, "
             f"parallel={cfg['parallel']}): {counts['ok']} processes ok, {counts['hang']} hung, "
             f"{counts['error']} failed, in {elapsed:.0f} s")
     print("stress: " + line)
