@@ -4,10 +4,11 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 REF_STAMP := $(VENV)/.installed-reference
+PEERS_STAMP := $(VENV)/.installed-peers
 # Compiled XLA programs are cached across runs and test sessions (see README, "Speed").
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.jax_cache
 
-.PHONY: setup run test test-slow bench reference record-reference clean
+.PHONY: setup run test test-slow bench peers reference record-reference clean
 
 setup: $(STAMP)
 
@@ -37,7 +38,16 @@ $(REF_STAMP): $(STAMP)
 record-reference: $(REF_STAMP)
 	$(PY) -m experiments.record_reference
 
-bench: $(REF_STAMP)
+# The peers of the trainer benchmark (SB3 TD3, sb3-contrib TRPO). torch==2.13.0 first: that
+# pin is a CPU build here; a torch that SB3 pulls in unpinned is a CUDA build of several GB.
+peers: $(PEERS_STAMP)
+
+$(PEERS_STAMP): $(REF_STAMP)
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[test,reference,peers]'
+	touch $(PEERS_STAMP)
+
+bench: $(PEERS_STAMP)
 	$(PY) -m experiments.bench all
 
 clean:

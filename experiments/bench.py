@@ -1,6 +1,6 @@
 """Throughput benchmarks; writes the tables of BENCHMARKS.md.
 
-    python -m experiments.bench [envs|safety|all] [--quick]
+    python -m experiments.bench [envs|safety|trainers|all] [--quick]
 
 envs: env steps/s of each task (preset bsg14, the only version the reference package ships) at
 batch 1, 256, 1024 and 4096: uniformly random actions, every substep, restarts included. The
@@ -8,6 +8,10 @@ batch is split over one worker process per core, each pinned to its core (the ha
 use both cores, see README "Hangs"); the table gives the sum. Beside it, in the same run: the
 pybullet reference (one env, if `make reference` installed it) and plain MuJoCo C stepping the
 same MJCF in a single-thread loop. Figures are medians of several timed repeats.
+
+trainers: every registered algorithm at 1, 4, 16, 64 seeds against Stable-Baselines3's TD3
+and sb3-contrib's TRPO on the pybullet reference, and against the machine's matmul rate
+(`experiments/bench_trainers.py`).
 """
 
 from __future__ import annotations
@@ -253,12 +257,14 @@ def main(argv: list[str]) -> int:
         return 0
     quick = "--quick" in argv
     targets = [a for a in argv if not a.startswith("--")] or ["all"]
-    valid = ("envs", "safety", "all")
+    valid = ("envs", "safety", "trainers", "all")
     for t in targets:
         if t not in valid:
             print(f"error: unknown benchmark {t!r}; valid: {', '.join(valid)}", file=sys.stderr)
             return 2
-    sections = {"safety": bench_safety, "envs": bench_envs}
+    from experiments.bench_trainers import bench_trainers
+
+    sections = {"safety": bench_safety, "envs": bench_envs, "trainers": bench_trainers}
     for name, bench in sections.items():
         if name in targets or "all" in targets:
             write_section(name, bench(quick))

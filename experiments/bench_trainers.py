@@ -1,0 +1,628 @@
+"""Trainer throughput against the peers and against the machine's own limit.
+
+    python -m experiments.bench trainers [--quick]       (writes BENCHMARKS.md)
+    python -m experiments.bench_trainers [--quick] [only=td3,trpo]   (prints it only)
+
+For every algorithm registered in `shrl_jax.trainer.ALGOS`, on ball_run (preset bsg14,
+the version the pybullet reference ships), at 1, 4, 16 and 64 vmapped seeds: env steps/s
+in total and per seed, time per seed-step, compile time, XLA's buffer bytes per seed and
+the process's peak RSS; the base algorithms also at 16 seeds on 2 simulated CPU devices
+(`XLA_FLAGS=--xla_force_host_platform_device_count=2`, both cores) and, for those with a
+peer, on car_run. Beside them, in the same run: Stable-Baselines3's TD3 and sb3-contrib's
+TRPO on the pybullet reference (`experiments.peers`), and the machine's float32 matmul
+rate at the updates' shapes and at 2048^3 (its peak), which the learners' FLOP/s are
+divided by (`shrl_jax.bench_trainer.flop_fraction`).
+
+Each measurement is a fresh subprocess pinned with taskset to one core, under a timeout.
+Two run at once, one per core, so their compiles overlap; a file lock makes every timed
+interval run alone (compiles hold it shared, timing exclusive), and a repeat during
+which other processes used more than a quarter of a core is discarded and repeated
+(`shrl_jax.bench_trainer.disturbance`). Figures are medians of at least 3 clean repeats;
+a figure with fewer is marked with "~" and the table says how many were clean.
+
+`--quick`: 16 seeds (and 1 seed for td3), 2 devices for td3 only, peers on BallRun only,
+shorter repeats; compiled programs come from the persistent cache when present.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+SEED_COUNTS = (1, 4, 16, 64)
+PEER_OF = {"td3": "td3", "hiro": "td3", "trpo": "trpo"}
+"""The peer each algorithm family is compared with (its safe_ variant shares it)."""
+TARGET = {"td3": 5.0, "trpo": 20.0}
+"""Per seed-step speed-up over the peer that issue 7 asks for, at 16 seeds."""
+COMPARE_SEEDS = 16
+OFF_POLICY = ("td3", "hiro")
+JOB_TIMEOUT = 1500.0
+
+
+def _cores() -> list[int]:
+    return sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [0]
+
+
+def _base(algo: str) -> str:
+    return algo.removeprefix("safe_")
+
+
+def _run_json(cmd: list[str], env: dict, timeout: float) -> dict:
+    """Runs `cmd`; its last stdout line as JSON, or {"error": ...}."""
+    try:
+        out = subprocess.run(
+            cmd, capture_output=True, text=True, cwd=ROOT, timeout=timeout, env=env
+        )
+    except subprocess.TimeoutExpired:
+        return {"error": f"timed out after {timeout:.0f} s"}
+    lines = out.stdout.strip().splitlines()
+    if out.returncode != 0 or not lines:
+        tail = [ln for ln in out.stderr.strip().splitlines() if ln.strip()][-1:]
+        return {"error": (tail or [f"exit {out.returncode}"])[0][:300]}
+    try:
+        return json.loads(lines[-1])
+    except json.JSONDecodeError:
+        return {"error": f"no JSON in: {lines[-1][:200]}"}
+
+
+class Jobs:
+    """Runs measurements in pinned subprocesses, at most one per core at a time."""
+
+    def __init__(self, max_tries: int = 0):
+        self.max_tries = max_tries
+        """Timed repeats per measurement at most (0: twice the repeats, to replace
+        disturbed ones)."""
+        self.lock = tempfile.NamedTemporaryFile(prefix="shrl-bench-lock-", delete=False)
+        # Every subprocess (ours, the peers, the matmul) shares this lock file.
+        os.environ["SHRL_BENCH_LOCK"] = self.lock.name
+        self.env = dict(os.environ)
+        self.cores = _cores()
+
+    def ours(
+        self,
+        algo: str,
+        env: str,
+        seeds: int,
+        repeats: int,
+        chunk: int,
+        core: str,
+        devices: int = 1,
+    ) -> dict:
+        env_vars = dict(self.env)
+        if devices > 1:
+            env_vars["XLA_FLAGS"] = (
+                env_vars.get("XLA_FLAGS", "")
+                + f" --xla_force_host_platform_device_count={devices}"
+            ).strip()
+        cmd = [
+            "taskset",
+            "-c",
+            core,
+            sys.executable,
+            "-m",
+            "shrl_jax.bench_trainer",
+            algo,
+            env,
+            str(seeds),
+            str(repeats),
+            str(chunk),
+            str(self.max_tries),
+        ]
+        t0 = time.perf_counter()
+        r = _run_json(cmd, env_vars, JOB_TIMEOUT)
+        r.update(
+            job_s=round(time.perf_counter() - t0, 1),
+            core=core,
+            algo=algo,
+            env=env,
+            seeds=seeds,
+            devices=r.get("devices", devices),
+        )
+        print(
+            f"  {algo} {env} seeds={seeds} devices={devices}: "
+            + (
+                r["error"]
+                if "error" in r
+                else f"{r['env_steps_per_s']:,.0f} env steps/s, compile {r['compile_s']:.0f} s"
+            )
+            + f" ({r['job_s']:.0f} s)",
+            flush=True,
+        )
+        return r
+
+    def peer(self, peer: str, env_id: str, size: int, repeats: int, core: str) -> dict:
+        from experiments import peers
+
+        r = peers.measure(
+            peer,
+            env_id,
+            core,
+            threads=1,
+            size=size,
+            repeats=repeats,
+            timeout=JOB_TIMEOUT,
+        )
+        print(f"  peer {peer} {env_id}: " + (r.get("error") or "ok"), flush=True)
+        return r
+
+    def matmul(self, core: str) -> dict:
+        cmd = [
+            "taskset",
+            "-c",
+            core,
+            sys.executable,
+            "-m",
+            "experiments.bench_trainers",
+            "_matmul",
+        ]
+        r = _run_json(cmd, self.env, 600)
+        print("  matmul: " + (r.get("error") or "ok"), flush=True)
+        return r
+
+    def parallel(self, tasks: list) -> list:
+        """Runs `tasks` (callables taking a core) one per core at a time, in order."""
+        import queue
+
+        free: queue.Queue = queue.Queue()
+        for c in self.cores:
+            free.put(str(c))
+        results = [None] * len(tasks)
+
+        def run(i):
+            core = free.get()
+            try:
+                results[i] = tasks[i](core)
+            finally:
+                free.put(core)
+
+        with ThreadPoolExecutor(len(self.cores)) as pool:
+            list(pool.map(run, range(len(tasks))))
+        return results
+
+
+def _matmul_worker() -> dict:
+    """The machine's float32 matmul rates on this process's core."""
+    from shrl_jax.bench_trainer import exclusive, matmul_rate
+
+    with exclusive():
+        return {
+            "update": matmul_rate(256, 64),
+            "update_16": matmul_rate(256, 64, batch=16),
+            "large": matmul_rate(2048, 2048, min_s=0.5),
+        }
+
+
+def plan(algos: tuple[str, ...], quick: bool) -> dict:
+    """What one run measures: {"ours": [(algo, env, seeds, devices)], "peers": [...]}."""
+    bases = [a for a in algos if not a.startswith("safe_")]
+    if quick:
+        ours = [(a, "ball_run", COMPARE_SEEDS, 1) for a in algos]
+        ours.insert(0, (algos[0], "ball_run", 1, 1))
+        two = [(algos[0], "ball_run", COMPARE_SEEDS, 2)]
+        peer_envs = ("ball_run",)
+    else:
+        ours = [(a, "ball_run", s, 1) for a in algos for s in SEED_COUNTS]
+        ours += [
+            (a, "car_run", COMPARE_SEEDS, 1) for a in bases if a in ("td3", "trpo")
+        ]
+        two = [(a, "ball_run", COMPARE_SEEDS, 2) for a in bases]
+        peer_envs = ("ball_run", "car_run")
+    peer_names = sorted({PEER_OF[_base(a)] for a in algos if _base(a) in PEER_OF})
+    peers = [(p, e) for e in peer_envs for p in peer_names]
+    return {"ours": ours, "two_devices": two, "peers": peers}
+
+
+def run(quick: bool, only: tuple[str, ...] = ()) -> dict:
+    """Every measurement of one benchmark run (the raw dicts); `only`: a subset of
+    the registered algorithms (default: all of them)."""
+    from experiments import peers as peers_mod
+    from shrl_jax.trainer import ALGOS
+
+    unknown = [a for a in only if a not in ALGOS]
+    if unknown:
+        raise ValueError(f"unknown algo {unknown[0]!r}; registered: {', '.join(ALGOS)}")
+    algos = tuple(a for a in ALGOS if not only or a in only)
+    p = plan(algos, quick)
+    repeats = 3
+    # Quick: no extra repeats to replace disturbed ones (they are flagged instead).
+    jobs = Jobs(max_tries=repeats if quick else 0)
+    chunk = 1000 if quick else 2000
+    have_peers = peers_mod.available()
+    td3_size, trpo_size = (500, 1) if quick else (1500, 2)
+    load_start = os.getloadavg()[0]
+    t_start = time.perf_counter()
+    print(
+        f"trainers: {len(p['ours'])} + {len(p['two_devices'])} runs of ours, "
+        f"{len(p['peers']) if have_peers else 0} of the peers",
+        flush=True,
+    )
+
+    tasks = [lambda core: ("matmul", jobs.matmul(core))]
+    if have_peers:
+        for peer, env in p["peers"]:
+            size = td3_size if peer == "td3" else trpo_size
+            tasks.append(
+                lambda core, peer=peer, env=env, size=size: (
+                    "peer",
+                    jobs.peer(peer, peers_mod.ENV_IDS[env], size, repeats, core),
+                )
+            )
+    # Largest first, so the long compiles overlap.
+    for algo, env, seeds, dev in sorted(p["ours"], key=lambda x: -x[2]):
+        tasks.append(
+            lambda core, a=algo, e=env, s=seeds: (
+                "ours",
+                jobs.ours(a, e, s, repeats, chunk, core),
+            )
+        )
+    results = jobs.parallel(tasks)
+    # 2 devices use both cores: alone.
+    all_cores = ",".join(str(c) for c in jobs.cores)
+    for algo, env, seeds, dev in p["two_devices"]:
+        if len(jobs.cores) < dev:
+            break
+        results.append(
+            ("ours", jobs.ours(algo, env, seeds, repeats, chunk, all_cores, dev))
+        )
+    out = {"ours": [], "peers": [], "matmul": {}}
+    for kind, r in results:
+        if kind == "matmul":
+            out["matmul"] = r
+        else:
+            out["peers" if kind == "peer" else "ours"].append(r)
+    out.update(
+        quick=quick,
+        algos=list(algos),
+        have_peers=have_peers,
+        peer_versions=peers_mod.versions() if have_peers else {},
+        load_average=[load_start, os.getloadavg()[0]],
+        wall_s=time.perf_counter() - t_start,
+        cores=len(jobs.cores),
+    )
+    os.unlink(jobs.lock.name)
+    return out
+
+
+# ----------------------------------------------------------------------------- tables
+def _fmt_rate(x: float | None, flagged: bool = False) -> str:
+    if x is None:
+        return "n/a"
+    return ("~" if flagged else "") + f"{x:,.0f}"
+
+
+def _find(rows: list[dict], **match) -> dict | None:
+    for r in rows:
+        if "error" not in r and all(r.get(k) == v for k, v in match.items()):
+            return r
+    return None
+
+
+def peer_rate(p: dict) -> tuple[float | None, bool, dict]:
+    """Median env steps/s of a peer's clean repeats (flagged if fewer than 3 clean)."""
+    from shrl_jax.bench_trainer import summarize
+
+    runs = p.get("runs") or []
+    rates = [r["env_steps"] / r["wall_s"] for r in runs]
+    s = summarize(rates, [r["disturbed"] for r in runs])
+    ms = summarize([r["ms_per_update"] for r in runs], [r["disturbed"] for r in runs])
+    rest = summarize(
+        [r["ms_rest_per_step"] for r in runs], [r["disturbed"] for r in runs]
+    )
+    return (
+        s["median"],
+        s["flagged"],
+        {
+            "ms_update": ms["median"],
+            "ms_rest": rest["median"],
+            "n_clean": s["n_clean"],
+            "n": s["n"],
+        },
+    )
+
+
+def time_split(r: dict, peak: float, upd: float) -> dict:
+    """Microseconds per seed-step: all of it, acting + env + replay (the warm-up
+    chunks' rate), the updates (the rest), and what the updates' FLOPs would take at
+    the machine's matmul peak and at the update-shape rate."""
+    total = r["us_per_seed_step"]
+    warm = r.get("warmup_env_steps_per_s")
+    act = 1e6 * r["num_envs"] / warm if warm else None
+    flops = r["flops_per_step"] / r["seeds"]
+    return {
+        "total": total,
+        "act_env": act,
+        "updates": total - act if act is not None else None,
+        "ideal_peak": 1e6 * flops / peak,
+        "ideal_update_shape": 1e6 * flops / upd,
+    }
+
+
+def where_time_goes(rows: list[dict], peak: float, upd: float) -> list[str]:
+    """The table that splits a seed-step's time, and what the split says."""
+
+    def us(x):
+        return "n/a" if x is None else f"{x:,.0f}"
+
+    out = [
+        "Where the time of a seed-step goes (us; acting + env + replay: the warm-up "
+        "chunks, which act and store but do not update; updates: the rest):",
+        "",
+        "| algo | seeds | per seed-step | acting + env + replay | updates | "
+        "updates' FLOPs at the peak | at the update-shape rate |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in sorted(rows, key=lambda r: (r["algo"], r["seeds"])):
+        if r["env"] != "ball_run":
+            continue
+        t = time_split(r, peak, upd)
+        out.append(
+            f"| {r['algo']} | {r['seeds']} | {us(t['total'])} | {us(t['act_env'])} | "
+            f"{us(t['updates'])} | {us(t['ideal_peak'])} | "
+            f"{us(t['ideal_update_shape'])} |"
+        )
+    out += [
+        "",
+        "The gap between the updates' time and their FLOPs at the matmul rate is work "
+        "that is not large matmuls: Adam on every parameter, activations and losses "
+        "(elementwise, memory-bound), the Polyak target update, the replay buffer's "
+        "random gathers, and XLA's per-operation cost on 64-wide layers, which a "
+        "while-loop body of small kernels pays on every step. Acting + env + replay is "
+        "the MJX physics, the policy's forward pass and the buffer write.",
+    ]
+    return out
+
+
+def render(res: dict, machine: str) -> str:
+    """The BENCHMARKS.md section of one run."""
+    from shrl_jax.bench_trainer import flop_fraction
+
+    quick = res["quick"]
+    cmd = "python -m experiments.bench trainers" + (" --quick" if quick else "")
+    mm = res.get("matmul") or {}
+    peak = (mm.get("large") or {}).get("flops_per_s")
+    upd = (mm.get("update_16") or {}).get("flops_per_s")
+    ours = res["ours"]
+    one_dev = [r for r in ours if "error" not in r and r["devices"] == 1]
+    lines = [
+        "### Trainer throughput, against the peers and the machine's limit",
+        "",
+        f"Command: `{cmd}` (preset bsg14; every algorithm in `shrl_jax.trainer.ALGOS` at its "
+        "`algo=` defaults; one pinned core per measurement unless said; medians of >= 3 "
+        "clean repeats, `~` where fewer were clean)",
+        "",
+        f"Machine: {machine}",
+        "",
+        f"Run: {res['wall_s'] / 60:.1f} min; 1-minute load average {res['load_average'][0]:.2f}"
+        f" at the start, {res['load_average'][1]:.2f} at the end.",
+        "",
+        "#### Ours, ball_run, vs the number of seeds",
+        "",
+        "| algo | seeds | envs/seed | env steps/s | per seed | us per seed-step | "
+        "vs 1 seed | update share | compile s | XLA MiB/seed | peak RSS MiB | "
+        "MFLOP/seed-step | % of matmul peak | clean |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in sorted(
+        one_dev,
+        key=lambda r: (
+            res["algos"].index(r["algo"]) if r["algo"] in res["algos"] else 99,
+            r["seeds"],
+        ),
+    ):
+        if r["env"] != "ball_run":
+            continue
+        base1 = _find(one_dev, algo=r["algo"], env="ball_run", seeds=1)
+        vs1 = (
+            f"{r['us_per_seed_step'] / base1['us_per_seed_step']:.2f}"
+            if base1
+            else "n/a"
+        )
+        fl = r["learn"]["flagged"]
+        frac = (
+            f"{100 * flop_fraction(r['flops_per_step'], r['trainer_steps_per_s'], peak):.0f}"
+            if peak
+            else "n/a"
+        )
+        comp = f"{r['compile_s']:.0f}" + (" (cached)" if r["compile_cached"] else "")
+        share = (
+            f"{r['update_share']:.2f}" if r.get("update_share") is not None else "n/a"
+        )
+        lines.append(
+            f"| {r['algo']} | {r['seeds']} | {r['num_envs']} | "
+            f"{_fmt_rate(r['env_steps_per_s'], fl)} | "
+            f"{_fmt_rate(r['env_steps_per_s_per_seed'], fl)} | {r['us_per_seed_step']:,.0f} | "
+            f"{vs1} | {share} | {comp} | {r['xla_bytes_per_seed'] / 2**20:.1f} | "
+            f"{r['peak_rss_bytes'] / 2**20:,.0f} | {r['flops_per_step'] / r['seeds'] / 1e6:.1f} | "
+            f"{frac} | {r['learn']['n_clean']}/{r['learn']['n']} |"
+        )
+    errors = [r for r in ours if "error" in r]
+    for r in errors:
+        lines.append(
+            f"\n{r['algo']} seeds={r['seeds']} devices={r['devices']}: failed "
+            f"({r['error']})"
+        )
+    lines += [
+        "",
+        "us per seed-step: wall time of one trainer step over the seeds (a step is one "
+        "action in each of a seed's envs); vs 1 seed: that time relative to 1 seed (below "
+        "1: vmapping amortises). update share: 1 - (warm-up chunk time / learning chunk "
+        "time), the part of a step spent in updates (n/a: no warm-up phase). compile: "
+        "tracing + lowering + XLA for the chunk program, `(cached)` where the persistent "
+        "cache served XLA's part. XLA MiB/seed: the chunk program's argument, output and "
+        "temporary buffers (replay buffer and rollout included) over the seeds; peak RSS: "
+        "the whole process, compiler included.",
+        "",
+    ]
+
+    # PEERS
+    peers = [p for p in res["peers"] if "error" not in p]
+    lines += [
+        "#### Against the peers (per seed-step, "
+        f"{COMPARE_SEEDS} seeds vmapped vs one peer process, same core count)",
+        "",
+    ]
+    if not res["have_peers"]:
+        lines.append(
+            "The peers are not installed (`make bench` or `pip install -e '.[peers]'`)."
+        )
+    else:
+        lines += [
+            "| task | ours | env steps/s per seed | peer | peer env steps/s | "
+            "peer ms/update | peer ms rest/step | speed-up | target | clean (peer) |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for env in ("ball_run", "car_run"):
+            env_id = {"ball_run": "SafetyBallRun-v0", "car_run": "SafetyCarRun-v0"}[env]
+            for algo in res["algos"]:
+                peer_name = PEER_OF.get(_base(algo))
+                mine = _find(one_dev, algo=algo, env=env, seeds=COMPARE_SEEDS)
+                p = next(
+                    (
+                        q
+                        for q in peers
+                        if q["peer"] == peer_name and q["env_id"] == env_id
+                    ),
+                    None,
+                )
+                if not (peer_name and mine and p):
+                    continue
+                rate, flagged, extra = peer_rate(p)
+                speed = mine["env_steps_per_s_per_seed"] / rate if rate else None
+                target = TARGET[peer_name]
+                verdict = "met" if speed and speed >= target else "missed"
+                label = {"td3": "SB3 TD3", "trpo": "sb3-contrib TRPO"}[peer_name]
+                lines.append(
+                    f"| {env} | {algo} | "
+                    f"{_fmt_rate(mine['env_steps_per_s_per_seed'], mine['learn']['flagged'])} | "
+                    f"{label} | {_fmt_rate(rate, flagged)} | {extra['ms_update']:.2f} | "
+                    f"{extra['ms_rest']:.2f} | {speed:.1f}x | >= {target:.0f}x: {verdict} | "
+                    f"{extra['n_clean']}/{extra['n']} |"
+                )
+        for p in res["peers"]:
+            if "error" in p:
+                lines.append(
+                    f"\npeer {p['peer']} on {p['env_id']} failed: {p['error']}"
+                )
+        v = res.get("peer_versions") or {}
+        lines += [
+            "",
+            "Peers: " + ", ".join(f"{k} {x}" for k, x in v.items()) + "; torch on "
+            "1 thread, pinned to one core like ours; TD3 [64,64], batch 256, one "
+            "gradient step per env step after our 2,500 warm-up steps; TRPO [64,64] "
+            "tanh, n_steps 2048 (ours: 16 envs x 128 steps), 10 CG iterations, 80 "
+            "value minibatch steps. Peer ms rest/step: env step, acting, replay and "
+            "SB3's bookkeeping, per env step.",
+        ]
+    lines.append("")
+
+    # DEVICES
+    two = [r for r in ours if "error" not in r and r["devices"] > 1]
+    if two:
+        lines += [
+            "#### 1 vs 2 simulated CPU devices (seed axis sharded, "
+            f"{COMPARE_SEEDS} seeds)",
+            "",
+            "| algo | 1 device, 1 core: env steps/s | 2 devices, 2 cores | speed-up | "
+            "compile s (2 devices) |",
+            "|---|---|---|---|---|",
+        ]
+        for r in two:
+            one = _find(one_dev, algo=r["algo"], env=r["env"], seeds=r["seeds"])
+            sp = (
+                f"{r['env_steps_per_s'] / one['env_steps_per_s']:.2f}x"
+                if one
+                else "n/a"
+            )
+            lines.append(
+                f"| {r['algo']} | {_fmt_rate(one and one['env_steps_per_s'])} | "
+                f"{_fmt_rate(r['env_steps_per_s'], r['learn']['flagged'])} | {sp} | "
+                f"{r['compile_s']:.0f} |"
+            )
+        lines.append("")
+
+    # LIMIT
+    lines += ["#### How close to the limit", ""]
+    if peak:
+        lines.append(
+            "Matmul rate of this core, float32, jitted (median of clean repeats): "
+            f"{mm['update']['flops_per_s'] / 1e9:.1f} GFLOP/s at {mm['update']['shape']}, "
+            f"{upd / 1e9:.1f} at {mm['update_16']['shape']} (an update's layer, 16 seeds "
+            f"vmapped), {peak / 1e9:.1f} at {mm['large']['shape']} (the peak)."
+        )
+        lines += [
+            "",
+            "| algo | seeds | MFLOP per step (XLA) | schedule factor | GFLOP/s | "
+            "% of peak | % of the update-shape rate |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for r in sorted(one_dev, key=lambda r: (r["algo"], r["seeds"])):
+            if r["env"] != "ball_run":
+                continue
+            gf = r["flops_per_s"]
+            lines.append(
+                f"| {r['algo']} | {r['seeds']} | {r['xla_flops_per_step'] / 1e6:,.1f} | "
+                f"{r['schedule_ratio']:.2f} | {gf / 1e9:.1f} | {100 * gf / peak:.0f} | "
+                f"{100 * gf / upd:.0f} |"
+            )
+        lines += [
+            "",
+            "FLOPs per step: XLA's cost analysis of the compiled chunk (it counts the "
+            "chunk's loop body, one trainer step of all seeds, once, and every `cond` at "
+            "its costliest branch), times the schedule factor: the matmul FLOPs a step "
+            "really runs, averaged over 256 steps of learning by following the step "
+            "counter through each `cond` of the jaxpr, over the same count taken XLA's "
+            "way (TD3: the actor and target update every 2nd step gives about 0.8; "
+            "TRPO: one update per 128-step rollout). Target: >= 50% of the peak for the "
+            "off-policy learners at their defaults.",
+            "",
+            *where_time_goes(one_dev, peak, upd),
+        ]
+    else:
+        lines.append("The matmul measurement failed: " + str(mm.get("error")))
+    lines.append("")
+    if quick:
+        lines.append(
+            "Quick run: fewer seed counts, 2 devices for one algorithm, peers on "
+            "BallRun only."
+        )
+        lines.append("")
+    return "\n".join(lines)
+
+
+def bench_trainers(quick: bool, only: tuple[str, ...] = ()) -> str:
+    """Runs the measurements and returns the BENCHMARKS.md section."""
+    from experiments.bench import machine_stamp
+
+    res = run(quick, only)
+    out = ROOT / "runs" / "bench"
+    out.mkdir(parents=True, exist_ok=True)
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    (out / f"trainers-{stamp}.json").write_text(json.dumps(res, indent=1))
+    return render(res, machine_stamp())
+
+
+def main(argv: list[str]) -> int:
+    if argv[:1] == ["_matmul"]:
+        print(json.dumps(_matmul_worker()))
+        return 0
+    only = tuple(
+        a for x in argv if x.startswith("only=") for a in x[5:].split(",") if a
+    )
+    try:
+        print(bench_trainers("--quick" in argv, only))
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

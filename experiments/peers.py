@@ -1,0 +1,320 @@
+"""The peers a user would pick instead, timed on the real pybullet reference env.
+
+    python -m experiments.peers td3 SafetyBallRun-v0 [--steps N] [--repeats R] ...
+    python -m experiments.peers trpo SafetyCarRun-v0 [--rollouts N] [--repeats R] ...
+
+Stable-Baselines3's TD3 and sb3-contrib's TRPO (PyTorch, CPU) on bullet-safety-gym 1.4.0,
+set up like ours (`shrl_jax.td3.TD3Config`, `shrl_jax.trpo.TRPOConfig` defaults):
+
+- TD3: [64, 64] ReLU actor and twin critics, batch 256, one gradient step per env step,
+  `learning_starts` uniform random steps first (ours: `warmup_steps`), Gaussian exploration
+  noise 0.1, lr 3e-4 for both (SB3 has one learning rate; ours are 3e-4 actor, 1e-3 critic:
+  the cost of an update does not depend on it).
+- TRPO: [64, 64] tanh policy and value networks, n_steps 2048 (ours: 16 envs x 128 steps),
+  10 value epochs of 256-sample minibatches (80 Adam steps, as ours), 10 CG iterations,
+  GAE lambda 0.97, max KL 0.01.
+
+Each call prints one JSON line: env steps/s while learning (the warm-up excluded: TD3's
+random steps, TRPO's first rollout and update), ms per update (TD3: one gradient step;
+TRPO: one policy + value update) and the rest of a step (env, acting, replay, SB3's
+bookkeeping). The figures are per repeat; a repeat carries its wall time, the CPU time of
+this process and of the whole machine, so the caller can discard disturbed repeats
+(`shrl_jax.bench_trainer.summarize`). Torch runs on `--threads` threads; the caller pins the
+process with taskset (`measure`), as it pins ours.
+
+The packages are optional (`pip install -e '.[peers]'`, or `make bench`); `available()` says
+whether they are installed, and nothing else in the project imports them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+PEERS = ("td3", "trpo")
+ENV_IDS = {"ball_run": "SafetyBallRun-v0", "car_run": "SafetyCarRun-v0"}
+PACKAGES = (
+    "torch",
+    "stable-baselines3",
+    "sb3-contrib",
+    "bullet-safety-gym",
+    "gymnasium",
+)
+
+
+def available() -> bool:
+    """True when torch, SB3, sb3-contrib and bullet-safety-gym can be imported."""
+    import importlib.util
+
+    return all(
+        importlib.util.find_spec(m) is not None
+        for m in ("torch", "stable_baselines3", "sb3_contrib", "bullet_safety_gym")
+    )
+
+
+def versions() -> dict:
+    """Installed versions of the peer stack ({} when not installed)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for p in PACKAGES:
+        try:
+            out[p] = version(p)
+        except PackageNotFoundError:
+            pass
+    return out
+
+
+def _ours_td3():
+    """Our TD3 defaults that the peer copies (read from the config, not restated)."""
+    from shrl_jax.td3 import TD3Config
+
+    return TD3Config()
+
+
+def _make_env(env_id: str, seed: int):
+    import bullet_safety_gym  # noqa: F401  (registers the Safety* envs)
+    import gymnasium as gym
+    import numpy as np
+
+    # bullet-safety-gym draws spawns from numpy's global generator (see reference_env).
+    np.random.seed(seed)
+    return gym.make(env_id)
+
+
+def _timed_train(model, counter: dict):
+    """Wraps model.train so the time inside gradient updates is summed in `counter`."""
+    inner = model.train
+
+    def train(*args, **kwargs):
+        t0 = time.perf_counter()
+        out = inner(*args, **kwargs)
+        counter["s"] += time.perf_counter() - t0
+        counter["calls"] += 1
+        return out
+
+    model.train = train
+
+
+def _repeat(model, steps: int, counter: dict) -> dict:
+    """One timed repeat: `steps` more env steps of learning; wall, CPU and update times."""
+    from shrl_jax.bench_trainer import cpu_snapshot, disturbance
+
+    counter.update(s=0.0, calls=0)
+    before = cpu_snapshot()
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=steps, reset_num_timesteps=False, progress_bar=False)
+    wall = time.perf_counter() - t0
+    after = cpu_snapshot()
+    return {
+        "wall_s": wall,
+        "env_steps": steps,
+        "update_s": counter["s"],
+        "updates": counter["calls"],
+        **disturbance(before, after),
+    }
+
+
+def measure_td3(env_id: str, steps: int, repeats: int, seed: int = 0) -> dict:
+    """SB3 TD3 learning on `env_id`: `repeats` timed runs of `steps` env steps each."""
+    import numpy as np
+    from stable_baselines3 import TD3
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    ours = _ours_td3()
+    env = _make_env(env_id, seed)
+    a_dim = env.action_space.shape[0]
+    half = float(np.max(env.action_space.high))
+    model = TD3(
+        "MlpPolicy",
+        env,
+        learning_rate=ours.actor_lr,
+        buffer_size=ours.buffer_size,
+        learning_starts=ours.warmup_steps,
+        batch_size=ours.batch_size,
+        tau=ours.tau,
+        gamma=ours.gamma,
+        train_freq=1,
+        gradient_steps=ours.updates_per_step,
+        policy_delay=ours.policy_delay,
+        target_policy_noise=ours.policy_noise * half,
+        target_noise_clip=ours.noise_clip * half,
+        action_noise=NormalActionNoise(
+            np.zeros(a_dim), ours.expl_noise * half * np.ones(a_dim)
+        ),
+        policy_kwargs={"net_arch": list(ours.hidden)},
+        seed=seed,
+        device="cpu",
+        verbose=0,
+    )
+    counter = {"s": 0.0, "calls": 0}
+    _timed_train(model, counter)
+    # WARM-UP: learning_starts uniform random steps (SB3 then does its first update).
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=ours.warmup_steps, progress_bar=False)
+    warmup_s = time.perf_counter() - t0
+    runs = [_repeat(model, steps, counter) for _ in range(repeats)]
+    for r in runs:
+        # TD3 runs one gradient step per train() call (gradient_steps = 1).
+        r["ms_per_update"] = (
+            1e3 * r["update_s"] / max(1, r["updates"] * ours.updates_per_step)
+        )
+        r["ms_rest_per_step"] = 1e3 * (r["wall_s"] - r["update_s"]) / r["env_steps"]
+    return {
+        "peer": "td3",
+        "env_id": env_id,
+        "hidden": list(ours.hidden),
+        "batch_size": ours.batch_size,
+        "updates_per_step": ours.updates_per_step,
+        "learning_starts": ours.warmup_steps,
+        "warmup_s": warmup_s,
+        "runs": runs,
+    }
+
+
+def measure_trpo(env_id: str, rollouts: int, repeats: int, seed: int = 0) -> dict:
+    """sb3-contrib TRPO on `env_id`: `repeats` timed runs of `rollouts` rollouts+updates."""
+    import torch
+    from sb3_contrib import TRPO
+
+    from shrl_jax.trpo import TRPOConfig
+
+    ours = TRPOConfig()
+    n_steps = 2048  # ours: run_defaults num_envs 16 x rollout_steps 128
+    env = _make_env(env_id, seed)
+    model = TRPO(
+        "MlpPolicy",
+        env,
+        learning_rate=ours.value_lr,
+        n_steps=n_steps,
+        batch_size=n_steps // ours.value_minibatches,
+        gamma=ours.gamma,
+        gae_lambda=ours.gae_lambda,
+        cg_max_steps=ours.cg_iters,
+        cg_damping=ours.damping,
+        line_search_shrinking_factor=ours.backtrack_coef,
+        line_search_max_iter=ours.backtrack_iters,
+        n_critic_updates=ours.value_epochs,
+        target_kl=ours.max_kl,
+        policy_kwargs={
+            "net_arch": {"pi": list(ours.hidden), "vf": list(ours.hidden)},
+            "activation_fn": torch.nn.Tanh,
+            "log_std_init": ours.init_log_std,
+        },
+        seed=seed,
+        device="cpu",
+        verbose=0,
+    )
+    counter = {"s": 0.0, "calls": 0}
+    _timed_train(model, counter)
+    # WARM-UP: the first rollout and update (torch's first-call costs) are not timed.
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=n_steps, progress_bar=False)
+    warmup_s = time.perf_counter() - t0
+    runs = [_repeat(model, rollouts * n_steps, counter) for _ in range(repeats)]
+    for r in runs:
+        r["ms_per_update"] = 1e3 * r["update_s"] / max(1, r["updates"])
+        r["ms_rest_per_step"] = 1e3 * (r["wall_s"] - r["update_s"]) / r["env_steps"]
+    return {
+        "peer": "trpo",
+        "env_id": env_id,
+        "hidden": list(ours.hidden),
+        "n_steps": n_steps,
+        "warmup_s": warmup_s,
+        "runs": runs,
+    }
+
+
+def measure(
+    peer: str,
+    env_id: str,
+    core: str,
+    threads: int,
+    size: int,
+    repeats: int,
+    timeout: float = 900.0,
+) -> dict:
+    """Runs one peer measurement in a fresh subprocess pinned with `taskset -c core`.
+
+    `size`: env steps per repeat (td3) or rollouts per repeat (trpo). Returns the JSON
+    dict of `measure_td3` / `measure_trpo`, or {"error": ...} on failure or timeout.
+    """
+    cmd = [
+        "taskset",
+        "-c",
+        core,
+        sys.executable,
+        "-m",
+        "experiments.peers",
+        peer,
+        env_id,
+        "--size",
+        str(size),
+        "--repeats",
+        str(repeats),
+        "--threads",
+        str(threads),
+    ]
+    env = {
+        **os.environ,
+        "OMP_NUM_THREADS": str(threads),
+        "MKL_NUM_THREADS": str(threads),
+    }
+    try:
+        out = subprocess.run(
+            cmd, capture_output=True, text=True, cwd=ROOT, timeout=timeout, env=env
+        )
+    except subprocess.TimeoutExpired:
+        return {
+            "peer": peer,
+            "env_id": env_id,
+            "error": f"timed out after {timeout:.0f} s",
+        }
+    if out.returncode != 0:
+        tail = out.stderr.strip().splitlines()[-1:] or ["no output"]
+        return {"peer": peer, "env_id": env_id, "error": tail[0][:300]}
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("peer", choices=PEERS)
+    ap.add_argument("env_id")
+    ap.add_argument(
+        "--size", type=int, default=0, help="td3: env steps; trpo: rollouts"
+    )
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    if not available():
+        print(
+            "error: the peers are not installed (pip install -e '.[peers]')",
+            file=sys.stderr,
+        )
+        return 2
+    import torch
+
+    # Same thread count as ours (the caller pins the process to as many cores).
+    torch.set_num_threads(args.threads)
+    torch.set_num_interop_threads(args.threads)
+    from shrl_jax.bench_trainer import exclusive
+
+    with exclusive():
+        if args.peer == "td3":
+            res = measure_td3(args.env_id, args.size or 2000, args.repeats, args.seed)
+        else:
+            res = measure_trpo(args.env_id, args.size or 2, args.repeats, args.seed)
+    res.update(threads=args.threads, versions=versions(), pid=os.getpid())
+    print(json.dumps(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

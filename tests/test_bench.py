@@ -1,0 +1,256 @@
+"""The trainer benchmark's arithmetic and bookkeeping: FLOP fraction, FLOP counting
+through conds and scans, median/disturbance rules, the section writer and the tables.
+No torch needed; the one peer check skips when the peers are not installed."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import bench, bench_trainers, peers
+from shrl_jax import bench_trainer as bt
+
+
+def test_flop_fraction_by_hand():
+    # 30 MFLOP per step at 1,000 steps/s is 30 GFLOP/s: half of a 60 GFLOP/s peak.
+    assert bt.flop_fraction(30e6, 1000.0, 60e9) == pytest.approx(0.5)
+    assert bt.flop_fraction(0.0, 1000.0, 60e9) == 0.0
+    with pytest.raises(ValueError):
+        bt.flop_fraction(1.0, 1.0, 0.0)
+
+
+def test_summarize_uses_clean_repeats_and_flags_too_few():
+    s = bt.summarize([1.0, 2.0, 3.0, 100.0], [False, False, False, True])
+    assert s == {"median": 2.0, "n": 4, "n_clean": 3, "flagged": False}
+    # Two clean of four: the median of all four, flagged.
+    s = bt.summarize([1.0, 2.0, 3.0, 100.0], [False, True, False, True])
+    assert s["median"] == 2.5 and s["flagged"] and s["n_clean"] == 2
+    assert bt.summarize([], [])["flagged"]
+
+
+def test_disturbance_counts_other_work_in_cores():
+    before = {"wall": 10.0, "own_cpu": 5.0, "busy": 100.0}
+    # 2 s wall, we used 2 CPU s, the machine 2.2: other work 0.1 core -> clean.
+    quiet = bt.disturbance(before, {"wall": 12.0, "own_cpu": 7.0, "busy": 102.2})
+    assert quiet["other_load"] == pytest.approx(0.1) and not quiet["disturbed"]
+    # The machine used 3.2 CPU s: another process took 0.6 core -> disturbed.
+    busy = bt.disturbance(before, {"wall": 12.0, "own_cpu": 7.0, "busy": 103.2})
+    assert busy["other_load"] == pytest.approx(0.6) and busy["disturbed"]
+    # No /proc/stat: nothing can be said, the repeat counts as clean.
+    blind = bt.disturbance(
+        {**before, "busy": None}, {"wall": 12.0, "own_cpu": 7.0, "busy": None}
+    )
+    assert blind["other_load"] is None and not blind["disturbed"]
+
+
+def test_timed_repeats_retries_disturbed_until_enough_clean(monkeypatch):
+    loads = iter([0.0, 0.9, 0.0, 0.9, 0.0, 0.0, 0.0])
+    monkeypatch.setattr(bt, "cpu_snapshot", dict)
+
+    def fake_disturbance(before, after):
+        load = next(loads)
+        return {"other_load": load, "disturbed": load > bt.OTHER_LOAD_LIMIT}
+
+    monkeypatch.setattr(bt, "disturbance", fake_disturbance)
+    runs = bt.timed_repeats(lambda: {"wall_s": 1.0}, repeats=3)
+    assert [r["disturbed"] for r in runs] == [False, True, False, True, False]
+
+
+def test_smallest_period():
+    assert bt.smallest_period([1, 2, 1, 2, 1, 2]) == 2
+    assert bt.smallest_period([5.0] * 8) == 1
+    assert bt.smallest_period([1, 2, 3, 4]) == 4
+
+
+M, K, N = 8, 4, 3
+MATMUL = 2 * M * K * N
+
+
+def _toy_chunk(length):
+    """A 'trainer' whose step runs a heavy update (3 matmuls) every 4th step after a
+    warm-up of 2 steps, and one matmul every step."""
+
+    def step(x, t):
+        x = jnp.tanh(x @ jnp.ones((K, K)))[:, :K]
+        heavy = lambda x: jnp.tanh(
+            ((x @ jnp.ones((K, N))) @ jnp.ones((N, K))) @ jnp.ones((K, K))
+        )
+        x = jax.lax.cond((t >= 2) & (t % 4 == 0), heavy, lambda x: x, x)
+        return x, None
+
+    def chunk(x, t0):
+        ts = t0 + jnp.arange(length, dtype=jnp.int32)
+        return jax.lax.scan(step, x, ts)[0]
+
+    return chunk
+
+
+def test_chunk_flops_follow_the_schedule_and_match_xla():
+    chunk = _toy_chunk(8)
+    x = jnp.ones((M, K))
+    closed = jax.make_jaxpr(chunk)(x, jnp.int32(0))
+    light = 2 * M * K * K
+    heavy = 2 * M * K * N + 2 * M * N * K + 2 * M * K * K
+    fl = bt.chunk_flops(closed, 0)
+    # Steps 0..7: heavy at t = 4 only (t = 0 is still warm-up).
+    expect = [light + (heavy if t >= 2 and t % 4 == 0 else 0) for t in range(8)]
+    assert fl["sequence"] == expect
+    assert fl["actual"] == pytest.approx(np.mean(expect))
+    assert fl["xla"] == light + heavy  # costliest branch, body once
+    fl8 = bt.chunk_flops(closed, 8)  # steps 8..15: heavy at 8 and 12, period 4
+    assert fl8["period"] == 4 and fl8["actual"] == pytest.approx(light + heavy / 4)
+    # XLA's own count of the compiled program agrees with the walker's "xla" mode
+    # (XLA adds a few scalar ops for the loop counter).
+    cost = jax.jit(chunk).lower(x, jnp.int32(0)).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    assert cost["flops"] >= fl["xla"]
+    assert cost["flops"] == pytest.approx(fl["xla"], rel=0.15)
+
+
+def test_walker_counts_vmapped_matmuls_per_seed():
+    w = jnp.ones((K, N))
+    f = jax.vmap(lambda x: x @ w)
+    closed = jax.make_jaxpr(lambda x, t: f(x))(jnp.ones((5, M, K)), jnp.int32(0))
+    assert bt._Walker("actual").closed(closed, [None, None])[0] == 5 * MATMUL
+
+
+def test_write_section_inserts_then_replaces(tmp_path, monkeypatch):
+    path = tmp_path / "BENCHMARKS.md"
+    path.write_text(
+        "# Benchmarks\n\n<!-- bench:envs -->\nold envs\n<!-- /bench:envs -->\n"
+    )
+    monkeypatch.setattr(bench, "BENCH_FILE", path)
+    bench.write_section("trainers", "first\n")
+    bench.write_section("trainers", "second\n")
+    text = path.read_text()
+    assert text.count("<!-- bench:trainers -->") == 1
+    assert "second\n<!-- /bench:trainers -->" in text and "first" not in text
+    assert "old envs" in text
+
+
+def _ours(algo, seeds, rate_per_seed, devices=1, env="ball_run", flagged=False):
+    steps_per_s = rate_per_seed  # one env per seed
+    return {
+        "algo": algo,
+        "env": env,
+        "seeds": seeds,
+        "devices": devices,
+        "num_envs": 1,
+        "env_steps_per_s": rate_per_seed * seeds,
+        "env_steps_per_s_per_seed": rate_per_seed,
+        "trainer_steps_per_s": steps_per_s,
+        "us_per_seed_step": 1e6 / (steps_per_s * seeds),
+        "update_share": 0.8,
+        "compile_s": 40.0,
+        "compile_cached": False,
+        "xla_bytes_per_seed": 2**20,
+        "peak_rss_bytes": 2**30,
+        "flops_per_step": 1.5e6 * seeds,
+        "xla_flops_per_step": 1.8e6 * seeds,
+        "schedule_ratio": 1.5 / 1.8,
+        "flops_per_s": 1.5e6 * seeds * steps_per_s,
+        "learn": {
+            "median": 1.0,
+            "n": 3,
+            "n_clean": 3 - flagged * 2,
+            "flagged": flagged,
+        },
+    }
+
+
+def test_render_tables_and_verdicts():
+    peer_runs = [
+        {
+            "env_steps": 1000,
+            "wall_s": 4.0,
+            "ms_per_update": 2.8,
+            "ms_rest_per_step": 0.7,
+            "disturbed": False,
+        }
+        for _ in range(3)
+    ]
+    res = {
+        "quick": True,
+        "algos": ["td3", "safe_td3"],
+        "have_peers": True,
+        "peer_versions": {"torch": "2.13.0"},
+        "load_average": [0.1, 0.2],
+        "wall_s": 120.0,
+        "matmul": {
+            "update": {"flops_per_s": 40e9, "shape": "[256x64]@[64x64]"},
+            "update_16": {"flops_per_s": 50e9, "shape": "16x[256x64]@[64x64]"},
+            "large": {"flops_per_s": 100e9, "shape": "[2048x2048]@[2048x2048]"},
+        },
+        "ours": [
+            _ours("td3", 1, 1500.0),
+            _ours("td3", 16, 2000.0),
+            _ours("safe_td3", 16, 1000.0, flagged=True),
+            _ours("td3", 16, 1800.0, devices=2),
+        ],
+        "peers": [{"peer": "td3", "env_id": "SafetyBallRun-v0", "runs": peer_runs}],
+    }
+    text = bench_trainers.render(res, "test machine")
+    # The peer runs 250 env steps/s: td3 is 8x (target 5x met), safe_td3 4x (missed).
+    assert "| ball_run | td3 | 2,000 | SB3 TD3 | 250 |" in text
+    assert "8.0x | >= 5x: met" in text and "4.0x | >= 5x: missed" in text
+    assert "~1,000" in text  # safe_td3's figure had too few clean repeats
+    # td3 at 16 seeds: 1.5 MFLOP per seed-step x 16 seeds x 2,000 trainer steps/s
+    # = 48 GFLOP/s, 48% of the 100 GFLOP/s peak.
+    row = next(ln for ln in text.splitlines() if ln.startswith("| td3 | 16 | 1 |"))
+    assert row.split("|")[13].strip() == "48"
+    assert row.split("|")[7].strip() == "0.05"  # 1/32,000 s vs 1/1,500 s per seed-step
+    assert "0.90x" in text  # 2 devices vs 1: 28,800 / 32,000 env steps/s
+
+
+def test_peer_rate_median_of_clean():
+    runs = [
+        {
+            "env_steps": 100,
+            "wall_s": w,
+            "ms_per_update": 1.0,
+            "ms_rest_per_step": 0.5,
+            "disturbed": d,
+        }
+        for w, d in [(1.0, False), (2.0, False), (4.0, False), (0.1, True)]
+    ]
+    rate, flagged, extra = bench_trainers.peer_rate({"runs": runs})
+    assert rate == 50.0 and not flagged and extra["n_clean"] == 3
+
+
+@pytest.mark.skipif(
+    not peers.available(), reason="the peers (torch, SB3) are not installed"
+)
+def test_peer_td3_measures_in_a_pinned_subprocess():
+    r = peers.measure(
+        "td3", "SafetyBallRun-v0", "0", threads=1, size=50, repeats=1, timeout=300
+    )
+    assert "error" not in r, r
+    (run,) = r["runs"]
+    assert run["env_steps"] == 50 and run["updates"] == 50
+    assert 0 < run["ms_per_update"] and run["update_s"] < run["wall_s"]
+    json.dumps(r)
+
+
+def test_learn_start_finds_nested_warmups():
+    import dataclasses
+
+    from shrl_jax.td3 import TD3Config
+    from shrl_jax.trainer import RunConfig
+
+    assert bt._learn_start(RunConfig(algo="td3")) == 2500
+    assert bt._learn_start(RunConfig(algo="safe_td3", num_envs=4, steps=400)) == 625
+
+    @dataclasses.dataclass(frozen=True)
+    class Two:
+        low: TD3Config = TD3Config(warmup_steps=300)
+        high: TD3Config = TD3Config(warmup_steps=1000)
+
+    @dataclasses.dataclass(frozen=True)
+    class Fake:
+        algo: str = "two"
+        num_envs: int = 1
+        two: Two = Two()
+
+    assert bt._learn_start(Fake()) == 1000
