@@ -42,6 +42,7 @@ from flax import struct
 from envs_mjx.wrappers import wrap_for_training
 from shrl_jax import replay
 from shrl_jax import shield as shield_lib
+from shrl_jax import trpo as trpo_lib
 from shrl_jax.rollout import (
     Trainer,
     env_health_metrics,
@@ -51,6 +52,7 @@ from shrl_jax.rollout import (
 )
 from shrl_jax.shield import SafetyConfig, Shield
 from shrl_jax.td3 import TD3, TD3Config, TD3State, Transition
+from shrl_jax.trpo import TRPOConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,6 +87,8 @@ class RunConfig:
     """TD3 hyperparameters."""
     safety: SafetyConfig = dataclasses.field(default_factory=SafetyConfig)
     """The safety layer of the safe_* algorithms."""
+    trpo: TRPOConfig = dataclasses.field(default_factory=TRPOConfig)
+    """TRPO's hyperparameters (algo=trpo, safe_trpo): trust region, CG, GAE, value fit."""
 
     @property
     def iterations(self) -> int:
@@ -266,6 +270,9 @@ def _td3_run_defaults(env_name: str) -> dict:
 
 ALGORITHMS: dict[str, AlgorithmSpec] = {
     "td3": AlgorithmSpec(make_td3_train, _td3_run_defaults),
+    "trpo": AlgorithmSpec(
+        trpo_lib.make_trpo_train, trpo_lib.run_defaults, trpo_lib.validate
+    ),
 }
 ALGOS: tuple[str, ...] = tuple(
     name for base in ALGORITHMS for name in (base, shield_lib.SAFE_PREFIX + base)
