@@ -10,7 +10,9 @@ never on a time-limit truncation)::
     y = r + gamma * (1 - terminal) * min_j Q'_j(s', clip(pi'(s') + eps, lo, hi)),
     eps = clip(N(0, sigma), -c, c)
 
-and the actor ascends Q_1(s, pi(s)) (deterministic policy gradient).
+and the actor ascends Q_1(s, pi(s)) (deterministic policy gradient). The critic loss is
+the squared error (TD3 paper) or, with `critic_loss="huber"`, twice the Huber loss with
+delta 1 (HIRO's TF code): the squared error for |error| <= 1, 2 |error| - 1 beyond.
 
 Defaults (`TD3Config`), chosen for CPU speed where they still learn: 64-64 ReLU networks
 (the tasks have 7-8 observation dims and 2 action dims; HIRO's 300-300 costs ~20x the
@@ -32,6 +34,9 @@ import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
+
+
+CRITIC_LOSSES = ("mse", "huber")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,6 +69,8 @@ class TD3Config:
     """Std of the Gaussian exploration noise, in units of the action half-range."""
     updates_per_step: int = 1
     """Gradient updates per trainer step (one step = one action in each of num_envs envs)."""
+    critic_loss: str = "mse"
+    """Critic regression loss: mse (TD3 paper) or huber (delta 1, HIRO's TF code)."""
 
 
 class Transition(NamedTuple):
@@ -124,6 +131,11 @@ class TD3:
         low: float | jax.Array = -1.0,
         high: float | jax.Array = 1.0,
     ):
+        if cfg.critic_loss not in CRITIC_LOSSES:
+            raise ValueError(
+                f"critic_loss must be one of {', '.join(CRITIC_LOSSES)}, "
+                f"got {cfg.critic_loss!r}"
+            )
         self.cfg = cfg
         self.obs_size = obs_size
         self.action_size = action_size
@@ -202,10 +214,14 @@ class TD3:
         )
         target = jax.lax.stop_gradient(target)
 
+        def regress(q):
+            if cfg.critic_loss == "huber":
+                return 2.0 * jnp.mean(optax.huber_loss(q, target, delta=1.0))
+            return jnp.mean((q - target) ** 2)
+
         def critic_loss(params):
             q1, q2 = self.q_values(params, batch.obs, batch.action)
-            loss = jnp.mean((q1 - target) ** 2) + jnp.mean((q2 - target) ** 2)
-            return loss, q1
+            return regress(q1) + regress(q2), q1
 
         (c_loss, q1), grads = jax.value_and_grad(critic_loss, has_aux=True)(
             state.critic

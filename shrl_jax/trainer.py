@@ -40,9 +40,11 @@ import jax.numpy as jnp
 from flax import struct
 
 from envs_mjx.wrappers import wrap_for_training
+from shrl_jax import hiro as hiro_lib
 from shrl_jax import replay
 from shrl_jax import shield as shield_lib
 from shrl_jax import trpo as trpo_lib
+from shrl_jax.hiro import HIROConfig
 from shrl_jax.rollout import (
     Trainer,
     env_health_metrics,
@@ -62,7 +64,7 @@ class RunConfig:
     env: str = "ball_run"
     """Task: ball_circle, ball_run, car_run (or a test probe: probe_bandit, probe_constant)."""
     algo: str = "td3"
-    """Algorithm: td3, safe_td3 (and see ALGOS)."""
+    """Algorithm: td3, hiro, trpo, or safe_ + one of them (with the safety layer)."""
     preset: str = "original"
     """Benchmark version of the task: original (the paper's) or bsg14 (PyPI 1.4.0)."""
     seed: int = 0
@@ -89,6 +91,8 @@ class RunConfig:
     """The safety layer of the safe_* algorithms."""
     trpo: TRPOConfig = dataclasses.field(default_factory=TRPOConfig)
     """TRPO's hyperparameters (algo=trpo, safe_trpo): trust region, CG, GAE, value fit."""
+    hiro: HIROConfig = dataclasses.field(default_factory=HIROConfig)
+    """HIRO's hyperparameters (algo=hiro, safe_hiro): two TD3 levels, relabelling."""
 
     @property
     def iterations(self) -> int:
@@ -272,6 +276,9 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
     "td3": AlgorithmSpec(make_td3_train, _td3_run_defaults),
     "trpo": AlgorithmSpec(
         trpo_lib.make_trpo_train, trpo_lib.run_defaults, trpo_lib.validate
+    ),
+    "hiro": AlgorithmSpec(
+        hiro_lib.make_hiro_train, hiro_lib.run_defaults, hiro_lib.validate
     ),
 }
 ALGOS: tuple[str, ...] = tuple(

@@ -1,0 +1,620 @@
+"""HIRO (Nachum et al. 2018) and safe-HIRO (paper sec. 4) in the scan trainer.
+
+Two TD3 levels (`shrl_jax.td3.TD3`), vmapped over seeds like every algorithm:
+
+* The high level acts every `c` env steps, and at every episode start (a goal is drawn
+  at each reset, never carried over from the last episode). Its action is a goal: a
+  relative target on the goal dims, obs[0:2] = 0.1 * (agent x, y) in metres in every
+  task, so a goal is in obs units (1 unit = 10 m) and bounded by +-`goal_range` per dim.
+* Between decisions the goal moves with the agent (goal transition, HIRO eq. 3 of
+  Nachum et al.; "Goal-conditioned HRL", paper sec. 3.3)::
+
+      g_{t+1} = s_t + g_t - s_{t+1}                        (on the goal dims)
+
+* The low level observes (s, g) and acts in the env; its intrinsic reward is::
+
+      r_t = -sqrt(||s_t + g_t - s_{t+1}||^2 + 1e-10)       (times low_reward_scale)
+
+  Its transitions are (s_t, g_t, a_t, r_t, s_{t+1}, h(s_t, g_t, s_{t+1}), terminal): the
+  next goal always follows the goal transition, also on the step where the high level
+  re-decides (the standard HIRO treatment, as the original code stores it: the low
+  level learns to pursue a target that stays fixed in the world, and its value of
+  s_{t+1} is the value of continuing toward it; the re-decision is the high level's
+  business, not part of the low level's MDP). s_{t+1} is `info["final_obs"]`, the true
+  next obs, at an episode's last step.
+* The high level stores one transition per window of c steps (or fewer, when an
+  episode end cuts the window): (s_t, g_t, R, s_{t+c}, terminal, the c states
+  s_t..s_{t+c-1}, the c raw low-level actions, the window length), with::
+
+      R = high_reward_scale * sum_{i < c} (R_{t+i} - eta * ||a_{t+i} - a*_{t+i}||)
+
+  i.e. the paper's shaped reward R* = R - eta * correction (eq. 4) summed over the
+  window and scaled (HIRO's code scales by 0.1). Plain HIRO has a* = a (correction 0).
+* Off-policy correction: every sampled high-level batch is relabelled with the current
+  low policy. Candidates: the stored g, s_{t+c} - s_t, and draws from
+  N(s_{t+c} - s_t, (relabel_std * goal_range)^2) per dim, all clipped to the goal range;
+  each is scored by -sum_i ||a_i - mu_lo(s_i, g~_i)||^2 over the window's valid steps,
+  with g~_i following the goal transition from the candidate
+  (g~_i = g~ + s_t - s_{t+i}); the argmax replaces g. See `relabel`.
+* safe-HIRO: the shield (`shrl_jax.shield`) projects the low level's raw action a onto
+  the linearised safe set; the env executes a*, the low buffer and the high window
+  keep the raw a (the low policy's own output, which relabelling compares with mu_lo),
+  and the high reward pays eta * ||a - a*|| (paper eq. 4).
+
+Updates: `hiro.low.updates_per_step` low-level TD3 updates every trainer step (one step
+= one action in each of num_envs envs), and `hiro.high.updates_per_step` high-level
+updates every c trainer steps. Each level acts uniformly at random (actions, goals) for
+its `warmup_steps` env steps and learns after them.
+
+Goal range (`run_defaults`): a window is c = 10 steps of dt = 1/60 s, 1/6 s. The ball
+rolls at up to ~12 m/s, 2 m per window, so +-0.3 obs units (+-3 m) lets the high level
+ask for full speed in any direction at any speed it can reach, and still for small
+corrections; the car reaches ~3.5 m/s, 0.6 m per window: +-0.1 (+-1 m).
+
+Memory per seed (float32): a low transition holds 2 * O + A + 2 numbers (ball: 18, 72
+bytes; 200k = 14 MB); a high window holds (c + 2) * O + c * A + k + 3 numbers (ball, c =
+10: 109, 436 bytes; 200k = 87 MB). Both buffers are capped at what the run can fill
+(`low_capacity`, `high_capacity`): a 300k-step run holds 30k windows per env, 13 MB.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import TYPE_CHECKING, Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from envs_mjx.wrappers import wrap_for_training
+from shrl_jax import replay
+from shrl_jax.rollout import (
+    Trainer,
+    env_health_metrics,
+    episode_metrics,
+    make_loop,
+    step_envs,
+)
+from shrl_jax.td3 import CRITIC_LOSSES, TD3, TD3Config, TD3State, Transition
+
+if TYPE_CHECKING:
+    from shrl_jax.shield import Shield
+    from shrl_jax.trainer import RunConfig
+
+GOAL_DIMS = 2
+"""The goal lives on obs[0:2] (0.1 * the agent's xy in metres, in every task)."""
+SQRT_EPS = 1e-10
+"""Inside the sqrt of the intrinsic reward (its gradient at 0 stays finite)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class HIROConfig:
+    """HIRO's hyperparameters (two TD3 levels; paper sec. 5: lr, noise, tau, gamma)."""
+
+    c: int = 10
+    """Env steps per high-level decision (the paper's k, HIRO's c)."""
+    goal_range: float = 0.3
+    """Goal half-range per dim, in obs units (obs[0:2] = 0.1 x metres: 0.3 = 3 m)."""
+    high_reward_scale: float = 0.1
+    """Scale of the high level's window reward sum (HIRO's code: 0.1)."""
+    low_reward_scale: float = 1.0
+    """Scale of the low level's intrinsic reward -||s + g - s'|| (obs units)."""
+    eta: float = 0.1
+    """safe-HIRO: weight of the safety layer's correction ||a - a*|| (paper eq. 4)."""
+    relabel: bool = True
+    """Off-policy goal relabelling of every sampled high-level batch."""
+    relabel_candidates: int = 10
+    """Candidate goals: the stored one, s_{t+c} - s_t, and the rest Gaussian draws."""
+    relabel_std: float = 0.5
+    """Std of the Gaussian candidates, in units of goal_range."""
+    low_sees_xy: bool = False
+    """Whether the low level observes the absolute xy (obs[0:2]); its task needs not."""
+    low: TD3Config = dataclasses.field(
+        default_factory=lambda: TD3Config(
+            hidden=(64, 64), batch_size=128, buffer_size=200_000, expl_noise=0.2
+        )
+    )
+    """Low-level TD3 (acts in the env; random actions for its warmup_steps)."""
+    high: TD3Config = dataclasses.field(
+        default_factory=lambda: TD3Config(
+            hidden=(64, 64), batch_size=100, buffer_size=200_000, expl_noise=0.2
+        )
+    )
+    """High-level TD3 (action: the goal); updates_per_step counts per c steps."""
+
+
+def validate(cfg: RunConfig) -> None:
+    """Raises ValueError (one line) for a HIRO config the trainer cannot run."""
+    h = cfg.hiro
+    if h.c < 1:
+        raise ValueError(f"hiro.c must be at least 1, got {h.c}")
+    if not h.goal_range > 0:
+        raise ValueError(f"hiro.goal_range must be positive, got {h.goal_range}")
+    if h.relabel_candidates < 2:
+        raise ValueError(
+            f"hiro.relabel_candidates must be at least 2, got {h.relabel_candidates}"
+        )
+    if h.eta < 0 or h.relabel_std < 0:
+        raise ValueError("hiro.eta and hiro.relabel_std must be non-negative")
+    for level in ("low", "high"):
+        t = getattr(h, level)
+        for name in ("batch_size", "buffer_size", "policy_delay", "updates_per_step"):
+            if getattr(t, name) < 1:
+                raise ValueError(
+                    f"hiro.{level}.{name} must be at least 1, got {getattr(t, name)}"
+                )
+        if not t.hidden or any(w < 1 for w in t.hidden):
+            raise ValueError(f"hiro.{level}.hidden must be positive widths")
+        if not 0.0 <= t.gamma <= 1.0 or not 0.0 < t.tau <= 1.0:
+            raise ValueError(f"hiro.{level}: gamma must be in [0, 1], tau in (0, 1]")
+        if t.critic_loss not in CRITIC_LOSSES:
+            raise ValueError(
+                f"hiro.{level}.critic_loss must be one of {', '.join(CRITIC_LOSSES)}"
+            )
+
+
+def run_defaults(env_name: str) -> dict:
+    """Dotted RunConfig keys that `algo=hiro` / `algo=safe_hiro` set for a task.
+
+    Measured on ball_run (README / BENCHMARKS.md, "HIRO"); the goal range follows the
+    agent's reach per window (module docstring).
+    """
+    goal_range = 0.1 if env_name.startswith("car") else 0.3
+    steps = 1_000_000 if env_name.startswith("car") else 300_000
+    return {
+        "steps": steps,
+        "num_envs": 1,
+        "hiro.goal_range": goal_range,
+    }
+
+
+# PURE PIECES --------------------------------------------------------------------
+
+
+def goal_transition(obs: jax.Array, goal: jax.Array, next_obs: jax.Array) -> jax.Array:
+    """h(s, g, s') = s + g - s' on the goal dims: the same world target, from s'."""
+    k = goal.shape[-1]
+    return obs[..., :k] + goal - next_obs[..., :k]
+
+
+def intrinsic_reward(obs: jax.Array, goal: jax.Array, next_obs: jax.Array) -> jax.Array:
+    """HIRO's low-level reward -||s + g - s'|| (1e-10 inside the sqrt)."""
+    d = goal_transition(obs, goal, next_obs)
+    return -jnp.sqrt(jnp.sum(d**2, axis=-1) + SQRT_EPS)
+
+
+def low_observation(obs: jax.Array, goal: jax.Array, sees_xy: bool) -> jax.Array:
+    """What the low level observes: (s, g), without the absolute xy unless `sees_xy`."""
+    k = goal.shape[-1]
+    return jnp.concatenate([obs if sees_xy else obs[..., k:], goal], axis=-1)
+
+
+class HighTransition(NamedTuple):
+    """One high-level window of up to c steps."""
+
+    obs: jax.Array
+    """[O] s_t, where the goal was chosen."""
+    goal: jax.Array
+    """[k] g_t, the goal chosen (relabelled when sampled)."""
+    reward: jax.Array
+    """[] high_reward_scale * sum of (env reward - eta * correction) over the window."""
+    next_obs: jax.Array
+    """[O] s_{t+c}: the true obs after the window (final_obs at an episode end)."""
+    terminal: jax.Array
+    """[] 1.0 where the window ended by a termination (truncation: 0, bootstrap)."""
+    states: jax.Array
+    """[c, O] s_t .. s_{t+c-1} (rows past `length` are stale)."""
+    actions: jax.Array
+    """[c, A] the raw low-level actions a_t .. a_{t+c-1}."""
+    length: jax.Array
+    """[] int32: valid steps of the window (c unless an episode end cut it)."""
+
+
+def relabel(
+    low_action,
+    batch: HighTransition,
+    key: jax.Array,
+    goal_range: float,
+    num_candidates: int = 10,
+    std: float = 0.5,
+) -> tuple[jax.Array, jax.Array]:
+    """HIRO's off-policy correction of a batch of windows (Nachum et al. 2018, eq. 5).
+
+    `low_action(states [..., O], goals [..., k]) -> [..., A]` is the current low policy.
+    Returns (goals [B, k], the index of the chosen candidate [B]): 0 = the stored goal,
+    1 = s_{t+c} - s_t, 2.. = Gaussian draws around it (std `std * goal_range` per dim),
+    all clipped to +-goal_range. The score of a candidate g~ is
+    -sum_{i < length} ||a_i - mu_lo(s_i, g~ + s_t - s_i)||^2 (the goal transition
+    from g~ in closed form); ties go to the lowest index, so the stored goal is kept
+    when it explains the actions as well as any other.
+    """
+    b, k = batch.goal.shape
+    c = batch.states.shape[1]
+    start = batch.obs[:, :k]
+    diff = batch.next_obs[:, :k] - start
+    noise = jax.random.normal(key, (b, num_candidates - 2, k)) * (std * goal_range)
+    cands = jnp.concatenate(
+        [batch.goal[:, None], diff[:, None], diff[:, None] + noise], axis=1
+    )
+    cands = jnp.clip(cands, -goal_range, goal_range)  # [B, N, k]
+    # g~_i = g~ + s_t - s_{t+i}: [B, N, c, k]
+    goals = cands[:, :, None, :] + (start[:, None, :] - batch.states[:, :, :k])[:, None]
+    states = jnp.broadcast_to(
+        batch.states[:, None], (b, num_candidates) + batch.states.shape[1:]
+    )
+    pred = low_action(states, goals)  # [B, N, c, A]
+    err = jnp.sum((batch.actions[:, None] - pred) ** 2, axis=-1)  # [B, N, c]
+    valid = (jnp.arange(c) < batch.length[:, None]).astype(err.dtype)  # [B, c]
+    score = -jnp.sum(err * valid[:, None], axis=-1)  # [B, N]
+    best = jnp.argmax(score, axis=-1)
+    chosen = jnp.take_along_axis(cands, best[:, None, None], axis=1)[:, 0]
+    return chosen, best
+
+
+def add_masked(state: replay.ReplayState, batch: Any, mask: jax.Array):
+    """Writes the rows of `batch` where `mask` is set over the oldest slots, in order.
+
+    The others are scattered out of bounds and dropped, so a fixed-shape batch of
+    windows adds only the windows that ended. Needs capacity >= the batch size.
+    """
+    cap = state.capacity
+    m = mask.astype(jnp.int32)
+    offset = jnp.cumsum(m) - m
+    idx = jnp.where(mask, (state.pos + offset) % cap, cap)
+    data = jax.tree.map(
+        lambda buf, x: buf.at[idx].set(x, mode="drop"), state.data, batch
+    )
+    n = jnp.sum(m)
+    return replay.ReplayState(
+        data=data, pos=(state.pos + n) % cap, size=jnp.minimum(state.size + n, cap)
+    )
+
+
+def window_reward(
+    rewards: jax.Array, corrections: jax.Array, eta: float, scale: float
+) -> jax.Array:
+    """The high level's reward of a window: scale * sum_i (R_i - eta * correction_i)
+    (paper eq. 4 per step, summed over the window's steps on the last axis)."""
+    return scale * jnp.sum(rewards - eta * corrections, axis=-1)
+
+
+# THE TRAINER --------------------------------------------------------------------
+
+
+def _cosine(u: jax.Array, v: jax.Array) -> jax.Array:
+    dot = jnp.sum(u * v, axis=-1)
+    return dot / (jnp.linalg.norm(u, axis=-1) * jnp.linalg.norm(v, axis=-1) + 1e-8)
+
+
+@struct.dataclass
+class Window:
+    """The high-level window each env is in (per env: leading axis num_envs)."""
+
+    obs: jax.Array
+    """[n, O] s_t at the window's start."""
+    goal: jax.Array
+    """[n, k] the goal chosen there."""
+    reward: jax.Array
+    """[n] sum so far of (env reward - eta * correction), unscaled."""
+    states: jax.Array
+    """[n, c, O] the states of the window so far."""
+    actions: jax.Array
+    """[n, c, A] the raw low-level actions so far."""
+    count: jax.Array
+    """[n] int32: steps taken in the window (0: a goal was just chosen)."""
+
+
+@struct.dataclass
+class HIROState:
+    """Everything one seed carries from step to step."""
+
+    env: Any
+    """The batched env state (brax State over num_envs envs)."""
+    low: TD3State
+    high: TD3State
+    low_buffer: replay.ReplayState
+    high_buffer: replay.ReplayState
+    goal: jax.Array
+    """[n, k] the low level's current goal for env.obs."""
+    window: Window
+    key: jax.Array
+
+
+class HIRO(NamedTuple):
+    """The two levels (for tests and benchmarks: `Trainer.algo`)."""
+
+    low: TD3
+    high: TD3
+    cfg: HIROConfig
+
+    def low_action(self, params: dict, obs: jax.Array, goal: jax.Array) -> jax.Array:
+        """mu_lo(s, g), the deterministic low-level policy."""
+        return self.low.policy(params, low_observation(obs, goal, self.cfg.low_sees_xy))
+
+    def high_goal(self, params: dict, obs: jax.Array) -> jax.Array:
+        """mu_hi(s), the deterministic high-level policy (a goal)."""
+        return self.high.policy(params, obs)
+
+
+def low_capacity(cfg: RunConfig) -> int:
+    """Low-level replay slots per seed: hiro.low.buffer_size, capped at the run's."""
+    run = cfg.iterations * cfg.num_envs
+    return max(cfg.num_envs, min(cfg.hiro.low.buffer_size, run))
+
+
+def high_capacity(cfg: RunConfig, episode_length: int) -> int:
+    """High-level replay slots (windows) per seed, capped at the windows the run makes
+    (a window ends every c steps and at every episode end)."""
+    t = cfg.iterations
+    per_env = math.ceil(t / cfg.hiro.c) + math.ceil(t / episode_length) + 1
+    full = per_env * cfg.num_envs
+    return max(cfg.num_envs, min(cfg.hiro.high.buffer_size, full))
+
+
+def make_hiro_train(cfg: RunConfig, env, shield: Shield) -> Trainer:
+    """HIRO (and safe-HIRO with an enabled shield): pure per-seed functions of a run."""
+    h = cfg.hiro
+    k, c = GOAL_DIMS, h.c
+    obs_size, act_size = env.observation_size, env.action_size
+    if obs_size < k:
+        raise ValueError(f"HIRO needs obs with at least {k} dims, got {obs_size}")
+    venv = wrap_for_training(env)
+    low_obs_size = obs_size + (k if h.low_sees_xy else 0)
+    low = TD3(h.low, low_obs_size, act_size)
+    high = TD3(h.high, obs_size, k, low=-h.goal_range, high=h.goal_range)
+    algo = HIRO(low=low, high=high, cfg=h)
+    n_envs = cfg.num_envs
+    total = cfg.iterations
+    warm_low = math.ceil(h.low.warmup_steps / n_envs)
+    warm_high = math.ceil(h.high.warmup_steps / n_envs)
+    high_windows = high_capacity(cfg, env.episode_length)
+
+    def init(key: jax.Array) -> HIROState:
+        k_env, k_low, k_high, k_goal, k_loop = jax.random.split(key, 5)
+        env_state = venv.reset(jax.random.split(k_env, n_envs))
+        obs = jnp.zeros((obs_size,))
+        lo = jnp.zeros((low_obs_size,))
+        zero = jnp.zeros(())
+        low_example = Transition(lo, jnp.zeros((act_size,)), zero, lo, zero)
+        high_example = HighTransition(
+            obs=obs,
+            goal=jnp.zeros((k,)),
+            reward=jnp.zeros(()),
+            next_obs=obs,
+            terminal=jnp.zeros(()),
+            states=jnp.zeros((c, obs_size)),
+            actions=jnp.zeros((c, act_size)),
+            length=jnp.zeros((), jnp.int32),
+        )
+        # The first goal of every env is drawn at reset (uniform: warm-up).
+        goal = high.random_action(k_goal, (n_envs,))
+        window = Window(
+            obs=env_state.obs,
+            goal=goal,
+            reward=jnp.zeros((n_envs,)),
+            states=jnp.zeros((n_envs, c, obs_size)),
+            actions=jnp.zeros((n_envs, c, act_size)),
+            count=jnp.zeros((n_envs,), jnp.int32),
+        )
+        return HIROState(
+            env=env_state,
+            low=low.init(k_low),
+            high=high.init(k_high),
+            low_buffer=replay.init(low_example, low_capacity(cfg)),
+            high_buffer=replay.init(high_example, high_windows),
+            goal=goal,
+            window=window,
+            key=k_loop,
+        )
+
+    def learn_low(agent, buffer, key, t):
+        # LOW UPDATES: every trainer step; the actor delay counts global updates.
+        n_upd = h.low.updates_per_step
+
+        def one(carry, j):
+            agent, key = carry
+            key, k_sample, k_update = jax.random.split(key, 3)
+            batch = replay.sample(buffer, k_sample, h.low.batch_size)
+            index = t * n_upd + j
+            delayed = index % h.low.policy_delay == 0
+            agent, m = low.update(agent, batch, k_update, delayed)
+            return (agent, key), m
+
+        (agent, _), m = jax.lax.scan(one, (agent, key), jnp.arange(n_upd))
+        return agent, {
+            "loss/critic_low": jnp.mean(m["loss/critic"]),
+            "loss/actor_low": jnp.sum(m["loss/actor"]),
+            "train/q_low": jnp.mean(m["train/q_mean"]),
+        }
+
+    def learn_high(agent, low_params, buffer, key, t):
+        # HIGH UPDATES: every c trainer steps, each on a freshly relabelled batch.
+        n_upd = h.high.updates_per_step
+
+        def one(carry, j):
+            agent, key = carry
+            key, k_sample, k_relabel, k_update = jax.random.split(key, 4)
+            batch = replay.sample(buffer, k_sample, h.high.batch_size)
+            if h.relabel:
+                goal, best = relabel(
+                    lambda s, g: algo.low_action(low_params, s, g),
+                    batch,
+                    k_relabel,
+                    h.goal_range,
+                    h.relabel_candidates,
+                    h.relabel_std,
+                )
+            else:
+                goal, best = batch.goal, jnp.zeros(batch.goal.shape[:1], jnp.int32)
+            tr = Transition(
+                batch.obs, goal, batch.reward, batch.next_obs, batch.terminal
+            )
+            index = (t // c) * n_upd + j
+            delayed = index % h.high.policy_delay == 0
+            agent, m = high.update(agent, tr, k_update, delayed)
+            m["hiro/relabel_original"] = jnp.mean(best == 0)
+            m["hiro/relabel_diff"] = jnp.mean(best == 1)
+            return (agent, key), m
+
+        (agent, _), m = jax.lax.scan(one, (agent, key), jnp.arange(n_upd))
+        return agent, {
+            "loss/critic_high": jnp.mean(m["loss/critic"]),
+            "loss/actor_high": jnp.sum(m["loss/actor"]),
+            "train/q_high": jnp.mean(m["train/q_mean"]),
+            "hiro/relabel_original": jnp.mean(m["hiro/relabel_original"]),
+            "hiro/relabel_diff": jnp.mean(m["hiro/relabel_diff"]),
+        }
+
+    def record(s: HIROState, raw, correction, nxt, new_goal):
+        """One seed: the low transitions, the windows' bookkeeping and the goals."""
+        obs, goal, w = s.env.obs, s.goal, s.window
+        true_next = nxt.info["final_obs"]
+        done = nxt.done
+        terminal = done * (1.0 - nxt.info["truncation"])
+        # LOW TRANSITIONS: raw action, intrinsic reward, next goal by the transition.
+        next_goal = goal_transition(obs, goal, true_next)
+        r_low = h.low_reward_scale * intrinsic_reward(obs, goal, true_next)
+        low_buffer = replay.add(
+            s.low_buffer,
+            Transition(
+                low_observation(obs, goal, h.low_sees_xy),
+                raw,
+                r_low,
+                low_observation(true_next, next_goal, h.low_sees_xy),
+                terminal,
+            ),
+        )
+        # WINDOWS: append this step; a window ends after c steps or with the episode.
+        slot = (jnp.arange(c) == w.count[:, None])[..., None]  # [n, c, 1]
+        states = jnp.where(slot, obs[:, None], w.states)
+        actions = jnp.where(slot, raw[:, None], w.actions)
+        step_r = nxt.reward - h.eta * correction
+        reward = w.reward + step_r
+        count = w.count + 1
+        ended = (count >= c) | (done > 0)
+        high_r = h.high_reward_scale * reward
+        high_buffer = add_masked(
+            s.high_buffer,
+            HighTransition(
+                obs=w.obs,
+                goal=w.goal,
+                reward=high_r,
+                next_obs=true_next,
+                terminal=terminal,
+                states=states,
+                actions=actions,
+                length=count,
+            ),
+            ended,
+        )
+        # GOALS: a fresh one where a window ended (the restart's obs at an episode end),
+        # else the goal transition (nxt.obs is the true next obs there).
+        goal_next = jnp.where(ended[:, None], new_goal, next_goal)
+        e = ended[:, None]
+        window = Window(
+            obs=jnp.where(e, nxt.obs, w.obs),
+            goal=jnp.where(e, new_goal, w.goal),
+            reward=jnp.where(ended, 0.0, reward),
+            states=states,
+            actions=actions,
+            count=jnp.where(ended, 0, count),
+        )
+        n_ended = jnp.sum(ended)
+        metrics = {
+            "hiro/goal_distance": -jnp.mean(r_low) / h.low_reward_scale,
+            # The window reward at this step's rate: its mean over steps is the mean
+            # reward of a full window (a per-window value would read 0 on most steps).
+            "hiro/high_reward": h.high_reward_scale * c * jnp.mean(step_r),
+            "hiro/windows": n_ended.astype(jnp.float32),
+            "hiro/goal_norm": jnp.mean(jnp.linalg.norm(goal, axis=-1)),
+            # How well the low level follows: cos(goal, this step's xy displacement).
+            "hiro/goal_alignment": jnp.mean(
+                _cosine(goal, true_next[:, :k] - obs[:, :k])
+            ),
+        }
+        return low_buffer, high_buffer, goal_next, window, metrics
+
+    def real_step(s: HIROState, t: jax.Array) -> tuple[HIROState, dict]:
+        n_seeds = s.key.shape[0]
+        keys = jax.vmap(lambda key: jax.random.split(key, 5))(s.key)
+        key, k_act, k_goal, k_low, k_high = (keys[:, i] for i in range(5))
+        obs = s.env.obs  # [seed, env, O]
+        # ACT (low level): uniform random during warm-up, then mu_lo(s, g) plus noise.
+        raw = jax.lax.cond(
+            t < warm_low,
+            lambda kk: jax.vmap(lambda q: low.random_action(q, (n_envs,)))(kk),
+            lambda kk: jax.vmap(
+                lambda a, o, g, q: low.explore(
+                    a, low_observation(o, g, h.low_sees_xy), q
+                )
+            )(s.low, obs, s.goal, kk),
+            k_act,
+        )
+        # SAFETY LAYER (safe-HIRO): execute a*, keep the raw a for learning.
+        executed, correction, safety_m = shield.apply(
+            obs, s.env.info["constraints"], raw
+        )
+        # ENV STEP. done = 1 on an episode's last step; obs is then the restart and
+        # info["final_obs"] the true next observation.
+        nxt = step_envs(venv, s.env, executed)
+        # The high level's next goals, used where a window ends (incl. at a restart).
+        new_goal = jax.lax.cond(
+            t < warm_high,
+            lambda kk: jax.vmap(lambda q: high.random_action(q, (n_envs,)))(kk),
+            lambda kk: jax.vmap(high.explore)(s.high, nxt.obs, kk),
+            k_goal,
+        )
+        low_buffer, high_buffer, goal, window, hiro_m = jax.vmap(record)(
+            s, raw, correction, nxt, new_goal
+        )
+        zeros = lambda names: {n: jnp.zeros((n_seeds,)) for n in names}
+        low_names = ("loss/critic_low", "loss/actor_low", "train/q_low")
+        agent_low, low_m = jax.lax.cond(
+            t >= warm_low,
+            lambda a, b, kk: jax.vmap(learn_low, in_axes=(0, 0, 0, None))(a, b, kk, t),
+            lambda a, b, kk: (a, zeros(low_names)),
+            s.low,
+            low_buffer,
+            k_low,
+        )
+        high_names = (
+            "loss/critic_high",
+            "loss/actor_high",
+            "train/q_high",
+            "hiro/relabel_original",
+            "hiro/relabel_diff",
+        )
+        agent_high, high_m = jax.lax.cond(
+            (t >= warm_high) & (t % c == c - 1),
+            lambda a, lp, b, kk: jax.vmap(learn_high, in_axes=(0, 0, 0, 0, None))(
+                a, lp, b, kk, t
+            ),
+            lambda a, lp, b, kk: (a, zeros(high_names)),
+            s.high,
+            agent_low.actor,
+            high_buffer,
+            k_high,
+        )
+        metrics = {
+            **episode_metrics(nxt),
+            "train/reward": jnp.mean(nxt.reward, axis=1),
+            **env_health_metrics(nxt),
+            **low_m,
+            **high_m,
+            **hiro_m,
+            **{name: jnp.mean(v, axis=1) for name, v in safety_m.items()},
+        }
+        state = HIROState(
+            env=nxt,
+            low=agent_low,
+            high=agent_high,
+            low_buffer=low_buffer,
+            high_buffer=high_buffer,
+            goal=goal,
+            window=window,
+            key=key,
+        )
+        return state, metrics
+
+    return make_loop(cfg, algo, init, real_step, total)
