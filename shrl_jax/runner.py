@@ -178,17 +178,29 @@ def diagnostic_rows(
 ) -> list[list]:
     """One train_metrics.csv row per seed: the means over the chunk's `steps` real steps.
 
-    A `loss/*` metric is zero on steps without an update (warm-up, schedules); its mean
-    is taken over the steps where it is non-zero, so a loss is not diluted by them.
+    Update-time metrics are zero on steps without an update (warm-up, TRPO's rollout
+    steps, HIRO's high level between decisions) and must not be diluted by them: a
+    `loss/*` metric is averaged over its non-zero steps; where the algorithm reports
+    `train/updates` (1 on steps with an update), a metric that is zero on every step
+    without one is averaged over the update steps.
     """
     rows = []
     n_seeds = np.asarray(metrics[keys[0]]).shape[0] if keys else 0
     for s in range(n_seeds):
         row = [cfg.seed + s, math.ceil(t_end / cfg.chunk_iterations), t_end * cfg.num_envs]
+        per_step = {
+            k: np.asarray(metrics[k])[s, :steps].reshape(steps, -1).mean(axis=1)
+            for k in keys
+        }
+        updates = per_step.get("train/updates")
         for k in keys:
-            v = np.asarray(metrics[k])[s, :steps].reshape(steps, -1).mean(axis=1)
+            v = per_step[k]
             if k.startswith("loss/"):
                 v = v[v != 0]
+            elif updates is not None and k != "train/updates":
+                idle = updates == 0
+                if idle.any() and (~idle).any() and not np.any(v[idle]):
+                    v = v[~idle]
             row.append(_fmt(v.mean()) if v.size else "0")
         rows.append(row)
     return rows

@@ -1,0 +1,33 @@
+"""The runner's per-chunk diagnostics rows (train_metrics.csv), by hand."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shrl_jax.runner import diagnostic_keys, diagnostic_rows
+from shrl_jax.trainer import RunConfig
+
+
+def test_update_metrics_are_averaged_over_update_steps_only():
+    cfg = RunConfig(env="probe_bandit", seed=3, seeds=2, steps=8, num_envs=2, chunk_steps=8)
+    updates = np.array([[0, 0, 0, 1], [0, 0, 0, 1]], np.float32)  # [seed, step]
+    metrics = {
+        "episode/done": np.zeros((2, 4, 2)),
+        "train/updates": updates,
+        "train/kl": updates * np.array([[0.004], [0.008]]),
+        "train/reward": np.array([[1.0, 2.0, 3.0, 4.0], [0.0, 0.0, 0.0, 8.0]]),
+        "loss/critic": np.array([[0.0, 0.0, 2.0, 4.0], [0.0, 1.0, 0.0, 0.0]]),
+        "safety/intervened": np.ones((2, 4, 2)) * np.array([0.0, 1.0])[None, None],
+    }
+    keys = diagnostic_keys(metrics)
+    assert keys == sorted(k for k in metrics if k != "episode/done")
+    rows = diagnostic_rows(metrics, keys, cfg, t_end=4, steps=4)
+    got = [dict(zip(["seed", "chunk", "env_steps", *keys], r)) for r in rows]
+    assert got[0]["seed"] == 3 and got[1]["seed"] == 4 and got[0]["env_steps"] == 8
+    assert float(got[0]["train/kl"]) == 0.004 and float(got[1]["train/kl"]) == 0.008
+    assert float(got[0]["train/reward"]) == 2.5  # a per-step metric: plain mean
+    # Zero on idle steps and 8 on the update step: averaged over update steps only.
+    assert float(got[1]["train/reward"]) == 8.0
+    assert float(got[0]["loss/critic"]) == 3.0 and float(got[1]["loss/critic"]) == 1.0
+    assert float(got[0]["safety/intervened"]) == 0.5  # mean over envs, then steps
+    assert float(got[0]["train/updates"]) == 0.25
