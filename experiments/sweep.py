@@ -58,48 +58,38 @@ DOCS = {
     "envs": "comma-separated tasks",
     "out": "sweep folder (default sweeps/<preset>)",
     "workers": "cells run side by side, each pinned to its own core",
-    "budget": "multiplies every cell's env-step budget (CELL_STEPS)",
+    "budget": "multiplies every cell's env steps (the algorithm's run default for the task)",
     "cell_timeout": "seconds after which a cell's run is killed (it can be resumed)",
     "report": "only rebuild figure3.png and RESULTS.md from the cells on disk",
 }
-
-CELL_STEPS: dict[str, dict[str, int]] = {
-    "hiro": {"ball_run": 300_000, "ball_circle": 300_000, "car_run": 300_000},
-    "trpo": {"ball_run": 1_000_000, "ball_circle": 1_000_000, "car_run": 1_000_000},
-}
-"""Env steps per seed of each cell (safe_x as x), chosen so that one preset's sweep
-fits the 2-hour target on 2 cores (see RESULTS.md for the wall-clock it took)."""
 
 LAST_FRACTION = 0.1
 """Final figures are each seed's mean over its last tenth of episodes."""
 
 
 # ----------------------------------------------------------------------------- cells
-def _base(algo: str) -> str:
-    return algo.removeprefix("safe_")
-
-
 def cell_dir(out: Path, env: str, algo: str) -> Path:
     return out / f"{env}__{algo}"
 
 
 def cell_args(env: str, algo: str, opts: dict, passthrough: list[str]) -> list[str]:
-    """The experiments.run words of one cell (passthrough words win)."""
-    steps = CELL_STEPS.get(_base(algo), {}).get(env)
+    """The experiments.run words of one cell (passthrough words win).
+
+    A cell's env steps are the algorithm's run default for the task (what
+    `experiments.run env=.. algo=..` trains), times `budget`, rounded to a multiple of
+    its num_envs.
+    """
+    from shrl_jax.trainer import RunConfig, run_defaults
+
     words = [f"env={env}", f"algo={algo}", f"preset={opts['preset']}",
              f"seeds={opts['seeds']}", f"seed={opts['seed']}"]
     given = {w.partition("=")[0] for w in passthrough}
-    if steps is not None and "steps" not in given:
-        words.append(f"steps={_round_steps(steps * opts['budget'], env, algo)}")
+    if "steps" not in given and opts["budget"] != 1.0:
+        defaults = run_defaults(algo, env)
+        steps = defaults.get("steps", RunConfig.steps) * opts["budget"]
+        n = int(defaults.get("num_envs", RunConfig.num_envs))
+        words.append(f"steps={max(n, int(round(steps / n)) * n)}")
     return words + passthrough
-
-
-def _round_steps(steps: float, env: str, algo: str) -> int:
-    """A budget rounded to a multiple of the cell's num_envs (run's requirement)."""
-    from shrl_jax.trainer import run_defaults
-
-    n = int(run_defaults(algo, env).get("num_envs", 1))
-    return max(n, int(round(steps / n)) * n)
 
 
 def is_done(path: Path) -> bool:
