@@ -55,11 +55,29 @@ def _base(algo: str) -> str:
     return algo.removeprefix("safe_")
 
 
+def die_with_parent() -> None:
+    """preexec_fn: the child gets SIGTERM when the thread that started it ends (Linux),
+    so stopping the benchmark stops its measurements too."""
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL("libc.so.6").prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
 def _run_json(cmd: list[str], env: dict, timeout: float) -> dict:
     """Runs `cmd`; its last stdout line as JSON, or {"error": ...}."""
     try:
         out = subprocess.run(
-            cmd, capture_output=True, text=True, cwd=ROOT, timeout=timeout, env=env
+            cmd,
+            capture_output=True,
+            text=True,
+            cwd=ROOT,
+            timeout=timeout,
+            env=env,
+            preexec_fn=die_with_parent,
         )
     except subprocess.TimeoutExpired:
         return {"error": f"timed out after {timeout:.0f} s"}
@@ -188,6 +206,23 @@ class Jobs:
         return results
 
 
+def best_matmul(runs: list[dict]) -> dict:
+    """Per shape, the best of several matmul measurements: an unflagged one over a
+    flagged one, then the higher rate."""
+    best: dict = {}
+    for run in runs:
+        if "error" in run:
+            continue
+        for shape, m in run.items():
+            old = best.get(shape)
+            if old is None or (m["flagged"], -m["flops_per_s"]) < (
+                old["flagged"],
+                -old["flops_per_s"],
+            ):
+                best[shape] = m
+    return best or next((r for r in runs if "error" in r), {"error": "not measured"})
+
+
 def _matmul_worker() -> dict:
     """The machine's float32 matmul rates on this process's core."""
     from shrl_jax.bench_trainer import exclusive, matmul_rate
@@ -272,12 +307,16 @@ def run(quick: bool, only: tuple[str, ...] = ()) -> dict:
         results.append(
             ("ours", jobs.ours(algo, env, seeds, repeats, chunk, all_cores, dev))
         )
-    out = {"ours": [], "peers": [], "matmul": {}}
+    # The matmul again at the end: the peak is the better of the two (a busy moment
+    # only lowers it, and a low peak would overstate every fraction).
+    results.append(("matmul", jobs.matmul(str(jobs.cores[0]))))
+    out = {"ours": [], "peers": [], "matmul": {}, "matmul_runs": []}
     for kind, r in results:
         if kind == "matmul":
-            out["matmul"] = r
+            out["matmul_runs"].append(r)
         else:
             out["peers" if kind == "peer" else "ours"].append(r)
+    out["matmul"] = best_matmul(out["matmul_runs"])
     out.update(
         quick=quick,
         algos=list(algos),
@@ -296,6 +335,10 @@ def _fmt_rate(x: float | None, flagged: bool = False) -> str:
     if x is None:
         return "n/a"
     return ("~" if flagged else "") + f"{x:,.0f}"
+
+
+def _gflops(m: dict) -> str:
+    return ("~" if m.get("flagged") else "") + f"{m['flops_per_s'] / 1e9:.1f}"
 
 
 def _find(rows: list[dict], **match) -> dict | None:
@@ -468,6 +511,10 @@ def render(res: dict, machine: str) -> str:
         "#### Against the peers (per seed-step, "
         f"{COMPARE_SEEDS} seeds vmapped vs one peer process, same core count)",
         "",
+        f"Speed-up = the time of one seed's env step in a peer run over ours with "
+        f"{COMPARE_SEEDS} seeds trained together, i.e. our env steps/s summed over the "
+        "seeds over the peer's env steps/s.",
+        "",
     ]
     if not res["have_peers"]:
         lines.append(
@@ -475,7 +522,7 @@ def render(res: dict, machine: str) -> str:
         )
     else:
         lines += [
-            "| task | ours | env steps/s per seed | peer | peer env steps/s | "
+            f"| task | ours | env steps/s, {COMPARE_SEEDS} seeds | peer | peer env steps/s | "
             "peer ms/update | peer ms rest/step | speed-up | target | clean (peer) |",
             "|---|---|---|---|---|---|---|---|---|---|",
         ]
@@ -495,13 +542,13 @@ def render(res: dict, machine: str) -> str:
                 if not (peer_name and mine and p):
                     continue
                 rate, flagged, extra = peer_rate(p)
-                speed = mine["env_steps_per_s_per_seed"] / rate if rate else None
+                speed = mine["env_steps_per_s"] / rate if rate else None
                 target = TARGET[peer_name]
                 verdict = "met" if speed and speed >= target else "missed"
                 label = {"td3": "SB3 TD3", "trpo": "sb3-contrib TRPO"}[peer_name]
                 lines.append(
                     f"| {env} | {algo} | "
-                    f"{_fmt_rate(mine['env_steps_per_s_per_seed'], mine['learn']['flagged'])} | "
+                    f"{_fmt_rate(mine['env_steps_per_s'], mine['learn']['flagged'])} | "
                     f"{label} | {_fmt_rate(rate, flagged)} | {extra['ms_update']:.2f} | "
                     f"{extra['ms_rest']:.2f} | {speed:.1f}x | >= {target:.0f}x: {verdict} | "
                     f"{extra['n_clean']}/{extra['n']} |"
@@ -552,25 +599,31 @@ def render(res: dict, machine: str) -> str:
     lines += ["#### How close to the limit", ""]
     if peak:
         lines.append(
-            "Matmul rate of this core, float32, jitted (median of clean repeats): "
-            f"{mm['update']['flops_per_s'] / 1e9:.1f} GFLOP/s at {mm['update']['shape']}, "
-            f"{upd / 1e9:.1f} at {mm['update_16']['shape']} (an update's layer, 16 seeds "
-            f"vmapped), {peak / 1e9:.1f} at {mm['large']['shape']} (the peak)."
+            "Matmul rate of this core, float32, jitted (median of clean repeats, the "
+            "better of a measurement at the start and one at the end; `~`: fewer than 3 "
+            "clean): "
+            f"{_gflops(mm['update'])} GFLOP/s at {mm['update']['shape']}, "
+            f"{_gflops(mm['update_16'])} at {mm['update_16']['shape']} (an update's "
+            f"layer, 16 seeds vmapped), {_gflops(mm['large'])} at {mm['large']['shape']} "
+            "(the peak)."
         )
         lines += [
             "",
             "| algo | seeds | MFLOP per step (XLA) | schedule factor | GFLOP/s | "
-            "% of peak | % of the update-shape rate |",
-            "|---|---|---|---|---|---|---|",
+            "% of peak | % of the update-shape rate | target >= 50% of peak |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for r in sorted(one_dev, key=lambda r: (r["algo"], r["seeds"])):
             if r["env"] != "ball_run":
                 continue
             gf = r["flops_per_s"]
+            verdict = "n/a (on-policy)"
+            if _base(r["algo"]) in OFF_POLICY:
+                verdict = "met" if gf >= 0.5 * peak else "missed"
             lines.append(
                 f"| {r['algo']} | {r['seeds']} | {r['xla_flops_per_step'] / 1e6:,.1f} | "
                 f"{r['schedule_ratio']:.2f} | {gf / 1e9:.1f} | {100 * gf / peak:.0f} | "
-                f"{100 * gf / upd:.0f} |"
+                f"{100 * gf / upd:.0f} | {verdict} |"
             )
         lines += [
             "",

@@ -267,8 +267,16 @@ def measure(
         "MKL_NUM_THREADS": str(threads),
     }
     try:
+        from experiments.bench_trainers import die_with_parent
+
         out = subprocess.run(
-            cmd, capture_output=True, text=True, cwd=ROOT, timeout=timeout, env=env
+            cmd,
+            capture_output=True,
+            text=True,
+            cwd=ROOT,
+            timeout=timeout,
+            env=env,
+            preexec_fn=die_with_parent,
         )
     except subprocess.TimeoutExpired:
         return {

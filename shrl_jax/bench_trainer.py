@@ -41,8 +41,13 @@ FLOP_WINDOW = 256
 """Trainer steps over which the FLOPs of a step are averaged (covers update schedules)."""
 RUN_ITERATIONS = 1 << 20
 """The benchmark's run length in trainer steps (only the first few chunks run)."""
-CHUNK_QUANTUM = 128
-"""Timed chunks are multiples of this many trainer steps (whole update periods)."""
+CHUNK_QUANTUM = 32
+"""Timed chunks are multiples of this many trainer steps, and of the update periods
+named by PERIOD_FIELDS in the algorithm's config."""
+PERIOD_FIELDS = ("rollout_steps", "c", "policy_delay")
+"""Config fields (of the algorithm's own config) that are update periods in trainer
+steps: TRPO's rollout, HIRO's high-level interval, TD3's actor delay. The FLOP walk
+checks the result (`whole_periods` in a row)."""
 
 
 # ------------------------------------------------------------------- timing discipline
@@ -72,7 +77,13 @@ def disturbance(before: dict, after: dict, limit: float = OTHER_LOAD_LIMIT) -> d
     if before["busy"] is None or after["busy"] is None or wall <= 0:
         return {"own_cpu_s": own, "other_load": None, "disturbed": False}
     other = max(0.0, (after["busy"] - before["busy"]) - own) / wall
-    return {"own_cpu_s": own, "other_load": round(other, 3), "disturbed": other > limit}
+    return {
+        "own_cpu_s": own,
+        # Below ~0.9 for a pinned compute-bound process: something shared its core.
+        "own_share": round(own / wall, 3),
+        "other_load": round(other, 3),
+        "disturbed": other > limit,
+    }
 
 
 def summarize(
@@ -514,6 +525,23 @@ def _learn_start(cfg) -> int:
     return math.ceil(steps / cfg.num_envs)
 
 
+def _chunk_quantum(cfg) -> int:
+    """CHUNK_QUANTUM, made a multiple of every update period (PERIOD_FIELDS) of the
+    algorithm's config."""
+    import dataclasses
+
+    from shrl_jax import shield as shield_lib
+
+    sub = getattr(cfg, shield_lib.base_algo(cfg.algo), None)
+    q = CHUNK_QUANTUM
+    if dataclasses.is_dataclass(sub):
+        for name in PERIOD_FIELDS:
+            value = getattr(sub, name, None)
+            if isinstance(value, int) and not isinstance(value, bool) and value > 0:
+                q = math.lcm(q, value)
+    return q
+
+
 def _config(
     algo: str, env: str, seeds: int, preset: str, overrides: dict | None = None
 ):
@@ -578,12 +606,13 @@ def trainer_speed(
         trainer = make_train(cfg, brax_env, shield)
         keys = seed_keys(cfg)
 
-        # The chunk: whole blocks of CHUNK_QUANTUM steps (so whole update periods of
-        # e.g. TRPO's 128-step rollouts), about chunk_env_steps env steps of all seeds.
+        # The chunk: whole update periods, about chunk_env_steps env steps of all
+        # seeds, a power of two times the quantum.
         t_learn = _learn_start(cfg)
+        quantum = _chunk_quantum(cfg)
         per_step = seeds * cfg.num_envs
-        blocks = max(1.0, chunk_env_steps / per_step / CHUNK_QUANTUM)
-        chunk_it = CHUNK_QUANTUM * 2 ** round(math.log2(blocks))
+        blocks = max(1.0, chunk_env_steps / per_step / quantum)
+        chunk_it = quantum * 2 ** round(math.log2(blocks))
         t_start = chunk_it * math.ceil(max(t_learn, 2 * chunk_it) / chunk_it)
         # One budget for every seed count (2^20 trainer steps, more than any run
         # reaches here), so init is the same program and its buffers have full size.
@@ -664,7 +693,6 @@ def trainer_speed(
             tries = min(room, max_tries or 2 * repeats)
             warm_runs = timed_repeats(run_chunk, repeats, tries)
         t = max(t, t_start)
-        run_chunk()
         learn_runs = timed_repeats(run_chunk, repeats, max_tries)
         load_end = load_average()
 
@@ -736,11 +764,16 @@ def main(argv: list[str]) -> int:
     algo, env, seeds = argv[0], argv[1], int(argv[2])
     repeats = int(argv[3]) if len(argv) > 3 else 3
     chunk = int(argv[4]) if len(argv) > 4 else 2000
-    print(
-        json.dumps(
-            trainer_speed(algo, env, seeds, repeats=repeats, chunk_env_steps=chunk)
-        )
+    tries = int(argv[5]) if len(argv) > 5 else 0
+    row = trainer_speed(
+        algo,
+        env,
+        seeds,
+        repeats=repeats,
+        chunk_env_steps=chunk,
+        max_tries=tries or None,
     )
+    print(json.dumps(row))
     return 0
 
 

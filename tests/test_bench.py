@@ -186,22 +186,37 @@ def test_render_tables_and_verdicts():
         "ours": [
             _ours("td3", 1, 1500.0),
             _ours("td3", 16, 2000.0),
-            _ours("safe_td3", 16, 1000.0, flagged=True),
+            _ours("safe_td3", 16, 62.5, flagged=True),
             _ours("td3", 16, 1800.0, devices=2),
         ],
         "peers": [{"peer": "td3", "env_id": "SafetyBallRun-v0", "runs": peer_runs}],
     }
     text = bench_trainers.render(res, "test machine")
-    # The peer runs 250 env steps/s: td3 is 8x (target 5x met), safe_td3 4x (missed).
-    assert "| ball_run | td3 | 2,000 | SB3 TD3 | 250 |" in text
-    assert "8.0x | >= 5x: met" in text and "4.0x | >= 5x: missed" in text
-    assert "~1,000" in text  # safe_td3's figure had too few clean repeats
+    # The peer runs 250 env steps/s; per seed-step, 16 seeds of td3 at 2,000 env
+    # steps/s each are 128x faster (target 5x met).
+    assert "| ball_run | td3 | 32,000 | SB3 TD3 | 250 |" in text
+    assert "128.0x | >= 5x: met" in text
+    # safe_td3: 16 x 62.5 = 1,000 env steps/s, 4x (missed), too few clean repeats.
+    assert "| ball_run | safe_td3 | ~1,000 | SB3 TD3 |" in text
+    assert "4.0x | >= 5x: missed" in text
     # td3 at 16 seeds: 1.5 MFLOP per seed-step x 16 seeds x 2,000 trainer steps/s
     # = 48 GFLOP/s, 48% of the 100 GFLOP/s peak.
     row = next(ln for ln in text.splitlines() if ln.startswith("| td3 | 16 | 1 |"))
     assert row.split("|")[13].strip() == "48"
     assert row.split("|")[7].strip() == "0.05"  # 1/32,000 s vs 1/1,500 s per seed-step
     assert "0.90x" in text  # 2 devices vs 1: 28,800 / 32,000 env steps/s
+
+
+def test_best_matmul_prefers_clean_then_faster():
+    def m(rate, flagged):
+        return {"flops_per_s": rate, "flagged": flagged, "shape": "s"}
+
+    start = {"large": m(120e9, True), "update": m(50e9, False)}
+    end = {"large": m(100e9, False), "update": m(60e9, False)}
+    best = bench_trainers.best_matmul([start, {"error": "x"}, end])
+    assert best["large"]["flops_per_s"] == 100e9  # clean beats a faster flagged one
+    assert best["update"]["flops_per_s"] == 60e9
+    assert "error" in bench_trainers.best_matmul([{"error": "x"}])
 
 
 def test_peer_rate_median_of_clean():
@@ -254,3 +269,15 @@ def test_learn_start_finds_nested_warmups():
         two: Two = Two()
 
     assert bt._learn_start(Fake()) == 1000
+
+
+def test_chunk_quantum_covers_update_periods():
+    from shrl_jax.trainer import RunConfig
+
+    # TD3: the actor delay of 2 divides the quantum of 32.
+    assert bt._chunk_quantum(RunConfig(algo="td3")) == bt.CHUNK_QUANTUM
+    cfg = RunConfig(algo="td3")
+    import dataclasses
+
+    cfg = dataclasses.replace(cfg, td3=dataclasses.replace(cfg.td3, policy_delay=3))
+    assert bt._chunk_quantum(cfg) == 96
