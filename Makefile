@@ -19,8 +19,11 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[test]'
 	touch $(STAMP)
 
+# The main job: a short safe-HIRO demonstration on ball_run (the paper's method; the first
+# call also trains and caches the task's cost model). The full experiment:
+# python -m experiments.run env=car_run algo=safe_hiro
 run: $(STAMP)
-	$(PY) -m experiments.launch -- $(PY) -m experiments.run
+	$(PY) -m experiments.launch -- $(PY) -m experiments.run env=ball_run algo=safe_hiro steps=20000
 
 test: $(STAMP)
 	$(PY) -m experiments.launch -- $(PY) -m pytest -q
