@@ -213,7 +213,18 @@ def best_matmul(runs: list[dict]) -> dict:
     for run in runs:
         if "error" in run:
             continue
+        for u in run.get("td3_update", []):
+            # TD3's update alone: per seed count, the clean and faster measurement.
+            key = f"td3_update_{u['seeds']}"
+            old = best.get(key)
+            if old is None or (u["update_flagged"], u["update_us"]) < (
+                old["update_flagged"],
+                old["update_us"],
+            ):
+                best[key] = u
         for shape, m in run.items():
+            if shape == "td3_update":
+                continue
             old = best.get(shape)
             if old is None or (m["flagged"], -m["flops_per_s"]) < (
                 old["flagged"],
@@ -227,11 +238,14 @@ def _matmul_worker() -> dict:
     """The machine's float32 matmul rates on this process's core."""
     from shrl_jax.bench_trainer import exclusive, matmul_rate
 
+    from shrl_jax.bench_trainer import td3_update_speed
+
     with exclusive():
         return {
             "update": matmul_rate(256, 64),
             "update_16": matmul_rate(256, 64, batch=16),
             "large": matmul_rate(2048, 2048, min_s=0.5),
+            "td3_update": [td3_update_speed(1), td3_update_speed(COMPARE_SEEDS)],
         }
 
 
@@ -245,10 +259,10 @@ def plan(algos: tuple[str, ...], quick: bool) -> dict:
         peer_envs = ("ball_run",)
     else:
         ours = [(a, "ball_run", s, 1) for a in algos for s in SEED_COUNTS]
-        ours += [
-            (a, "car_run", COMPARE_SEEDS, 1) for a in bases if a in ("td3", "trpo")
-        ]
-        two = [(a, "ball_run", COMPARE_SEEDS, 2) for a in bases]
+        # Beside the peers on CarRun, and on 2 devices: one algorithm per peer family
+        # (the car's compile is the longest; HIRO's updates are TD3's).
+        ours += [(a, "car_run", COMPARE_SEEDS, 1) for a in bases if a == "td3"]
+        two = [(a, "ball_run", COMPARE_SEEDS, 2) for a in bases if a in ("td3", "trpo")]
         peer_envs = ("ball_run", "car_run")
     peer_names = sorted({PEER_OF[_base(a)] for a in algos if _base(a) in PEER_OF})
     peers = [(p, e) for e in peer_envs for p in peer_names]
@@ -423,6 +437,31 @@ def where_time_goes(rows: list[dict], peak: float, upd: float) -> list[str]:
     return out
 
 
+def td3_update_lines(mm: dict, peak: float) -> list[str]:
+    """What TD3's update costs alone (no env, no trainer loop), for the split above."""
+    parts = []
+    for seeds in (1, COMPARE_SEEDS):
+        u = mm.get(f"td3_update_{seeds}")
+        if not u:
+            continue
+        mark = "~" if u["update_flagged"] else ""
+        parts.append(
+            f"{mark}{u['update_us']:,.0f} us per seed-update at {seeds} seed"
+            f"{'s' if seeds > 1 else ''} ({u['update_flops_per_s'] / 1e9:.0f} GFLOP/s, "
+            f"{100 * u['update_flops_per_s'] / peak:.0f}% of the peak; replay sampling "
+            f"{u['sample_us']:,.1f} us)"
+        )
+    if not parts:
+        return []
+    return [
+        "",
+        "TD3's update alone (`td3_update_speed`: vmapped updates on a fixed batch in "
+        "one jitted scan, no env, no trainer loop): " + "; ".join(parts) + ". A seed-"
+        "step's updates minus this is what the trainer step adds around them (its "
+        "conds, the key splits, the metrics).",
+    ]
+
+
 def render(res: dict, machine: str) -> str:
     """The BENCHMARKS.md section of one run."""
     from shrl_jax.bench_trainer import flop_fraction
@@ -558,6 +597,21 @@ def render(res: dict, machine: str) -> str:
                 lines.append(
                     f"\npeer {p['peer']} on {p['env_id']} failed: {p['error']}"
                 )
+        lines += [
+            "",
+            "Every peer measurement of the run:",
+            "",
+            "| peer | task | env steps/s | ms per update | ms rest per step | clean |",
+            "|---|---|---|---|---|---|",
+        ]
+        for p in peers:
+            rate, flagged, extra = peer_rate(p)
+            label = {"td3": "SB3 TD3", "trpo": "sb3-contrib TRPO"}[p["peer"]]
+            lines.append(
+                f"| {label} | {p['env_id']} | {_fmt_rate(rate, flagged)} | "
+                f"{extra['ms_update']:.2f} | {extra['ms_rest']:.2f} | "
+                f"{extra['n_clean']}/{extra['n']} |"
+            )
         v = res.get("peer_versions") or {}
         lines += [
             "",
@@ -637,6 +691,7 @@ def render(res: dict, machine: str) -> str:
             "off-policy learners at their defaults.",
             "",
             *where_time_goes(one_dev, peak, upd),
+            *td3_update_lines(mm, peak),
         ]
     else:
         lines.append("The matmul measurement failed: " + str(mm.get("error")))

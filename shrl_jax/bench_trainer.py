@@ -525,6 +525,22 @@ def _learn_start(cfg) -> int:
     return math.ceil(steps / cfg.num_envs)
 
 
+def chunk_size(
+    env_steps: int, env_steps_per_step: int, quantum: int, warmup: int, repeats: int
+) -> int:
+    """Trainer steps per timed chunk: about `env_steps` env steps of all seeds
+    together, a power of two times `quantum` (whole update periods), and, where the
+    algorithm has a warm-up of `warmup` trainer steps, small enough that a first chunk
+    and `repeats` timed ones fit inside it."""
+    blocks = max(1.0, env_steps / env_steps_per_step / quantum)
+    if warmup:
+        blocks = max(1.0, min(blocks, warmup / (repeats + 1) / quantum))
+    n = quantum * 2 ** math.floor(math.log2(blocks) + 0.5)
+    while warmup and n > quantum and n * (repeats + 1) > warmup:
+        n //= 2
+    return n
+
+
 def _chunk_quantum(cfg) -> int:
     """CHUNK_QUANTUM, made a multiple of every update period (PERIOD_FIELDS) of the
     algorithm's config."""
@@ -610,9 +626,9 @@ def trainer_speed(
         # seeds, a power of two times the quantum.
         t_learn = _learn_start(cfg)
         quantum = _chunk_quantum(cfg)
-        per_step = seeds * cfg.num_envs
-        blocks = max(1.0, chunk_env_steps / per_step / quantum)
-        chunk_it = quantum * 2 ** round(math.log2(blocks))
+        chunk_it = chunk_size(
+            chunk_env_steps, seeds * cfg.num_envs, quantum, t_learn, repeats
+        )
         t_start = chunk_it * math.ceil(max(t_learn, 2 * chunk_it) / chunk_it)
         # One budget for every seed count (2^20 trainer steps, more than any run
         # reaches here), so init is the same program and its buffers have full size.
@@ -781,3 +797,87 @@ if __name__ == "__main__":
     import sys
 
     sys.exit(main(sys.argv[1:]))
+
+
+def td3_update_speed(seeds: int, n: int = 200, repeats: int = 5) -> dict:
+    """TD3's update alone and replay sampling alone, vmapped over `seeds`, on fixed
+    data in one jitted scan of `n` (no env, no trainer loop): microseconds per
+    seed-update, and the update's FLOP/s (its average matmul FLOPs, actor every
+    `policy_delay`-th update, from `chunk_flops`). Separates an update's own cost
+    from what the trainer step adds around it."""
+    import jax
+    import jax.numpy as jnp
+
+    from shrl_jax import replay
+    from shrl_jax.td3 import TD3, TD3Config, Transition
+
+    cfg = TD3Config()
+    obs_dim, act_dim, b = 8, 2, cfg.batch_size
+    algo = TD3(cfg, obs_dim, act_dim)
+    keys = jax.random.split(jax.random.key(0), seeds)
+    state = jax.vmap(algo.init)(keys)
+
+    def fake(k):
+        k1, k2 = jax.random.split(k)
+        o = jax.random.normal(k1, (b, obs_dim))
+        a = jax.random.uniform(k2, (b, act_dim), minval=-1.0, maxval=1.0)
+        return Transition(o, a, jnp.zeros(b), o, jnp.zeros(b))
+
+    batch = jax.vmap(fake)(keys)
+    one = Transition(
+        jnp.zeros(obs_dim),
+        jnp.zeros(act_dim),
+        jnp.zeros(()),
+        jnp.zeros(obs_dim),
+        jnp.zeros(()),
+    )
+    buffer = jax.vmap(lambda _: replay.init(one, cfg.buffer_size))(keys)
+
+    def updates(state, key):
+        def body(carry, i):
+            state, key = carry
+            key, k = jax.random.split(key)
+            state, m = jax.vmap(
+                lambda s, bb, kk: algo.update(s, bb, kk, i % cfg.policy_delay == 0)
+            )(state, batch, jax.random.split(k, seeds))
+            return (state, key), m["loss/critic"]
+
+        return jax.lax.scan(body, (state, key), jnp.arange(n))
+
+    def samples(buffer, key):
+        def body(key, _):
+            key, k = jax.random.split(key)
+            got = jax.vmap(lambda bb, kk: replay.sample(bb, kk, b))(
+                buffer, jax.random.split(k, seeds)
+            )
+            return key, got.obs.sum()
+
+        return jax.lax.scan(body, key, jnp.arange(n))
+
+    out = {"seeds": seeds}
+    for name, f, arg in (("update", updates, state), ("sample", samples, buffer)):
+        traced = jax.jit(f).trace(arg, jax.random.key(1))
+        run = traced.lower().compile()
+        jax.block_until_ready(run(arg, jax.random.key(1)))
+
+        def once():
+            t0 = time.perf_counter()
+            jax.block_until_ready(run(arg, jax.random.key(1)))
+            return {"wall_s": time.perf_counter() - t0}
+
+        runs = timed_repeats(once, repeats)
+        s = summarize([r["wall_s"] for r in runs], [r["disturbed"] for r in runs])
+        out[f"{name}_us"] = 1e6 * s["median"] / (n * seeds)
+        out[f"{name}_flagged"] = s["flagged"]
+        if name == "update":
+            # Matmul FLOPs of the n updates (the walker follows i % policy_delay).
+            out["update_flops"] = chunk_flops_scan(traced.jaxpr) / (n * seeds)
+    out["update_flops_per_s"] = out["update_flops"] / (out["update_us"] * 1e-6)
+    return out
+
+
+def chunk_flops_scan(closed_jaxpr) -> float:
+    """Matmul FLOPs of a program whose inputs carry no step counter (all followed
+    values come from constants inside it), as it really runs."""
+    n_in = len(closed_jaxpr.jaxpr.invars)
+    return _Walker("actual").closed(closed_jaxpr, [None] * n_in)[0]

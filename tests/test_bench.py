@@ -182,6 +182,13 @@ def test_render_tables_and_verdicts():
             "update": {"flops_per_s": 40e9, "shape": "[256x64]@[64x64]"},
             "update_16": {"flops_per_s": 50e9, "shape": "16x[256x64]@[64x64]"},
             "large": {"flops_per_s": 100e9, "shape": "[2048x2048]@[2048x2048]"},
+            "td3_update_1": {
+                "seeds": 1,
+                "update_us": 400.0,
+                "update_flagged": False,
+                "update_flops_per_s": 70e9,
+                "sample_us": 12.0,
+            },
         },
         "ours": [
             _ours("td3", 1, 1500.0),
@@ -205,6 +212,7 @@ def test_render_tables_and_verdicts():
     assert row.split("|")[13].strip() == "48"
     assert row.split("|")[7].strip() == "0.05"  # 1/32,000 s vs 1/1,500 s per seed-step
     assert "0.90x" in text  # 2 devices vs 1: 28,800 / 32,000 env steps/s
+    assert "400 us per seed-update at 1 seed (70 GFLOP/s, 70% of the peak" in text
 
 
 def test_best_matmul_prefers_clean_then_faster():
@@ -281,3 +289,14 @@ def test_chunk_quantum_covers_update_periods():
 
     cfg = dataclasses.replace(cfg, td3=dataclasses.replace(cfg.td3, policy_delay=3))
     assert bt._chunk_quantum(cfg) == 96
+
+
+def test_chunk_size_by_hand():
+    # TD3, 1 seed: ~2,000 env steps would be 64 quanta of 32, but 4 chunks must fit
+    # in the 2,500-step warm-up: 512 steps.
+    assert bt.chunk_size(2000, 1, 32, 2500, 3) == 512
+    # 16 seeds: 2000 / 16 / 32 = 3.9 quanta -> 4 -> 128 steps.
+    assert bt.chunk_size(2000, 16, 32, 2500, 3) == 128
+    # TRPO, 16 seeds x 16 envs, 128-step rollouts, no warm-up: one rollout.
+    assert bt.chunk_size(2000, 256, 128, 0, 3) == 128
+    assert bt.chunk_size(100_000, 16, 128, 0, 3) == 128 * 64  # 48.8 quanta -> 64
