@@ -6,12 +6,16 @@
 For every algorithm registered in `shrl_jax.trainer.ALGOS`, on ball_run (preset bsg14,
 the version the pybullet reference ships), at 1, 4, 16 and 64 vmapped seeds: env steps/s
 in total and per seed, time per seed-step, compile time, XLA's buffer bytes per seed and
-the process's peak RSS; the base algorithms also at 16 seeds on 2 simulated CPU devices
-(`XLA_FLAGS=--xla_force_host_platform_device_count=2`, both cores) and, for those with a
-peer, on car_run. Beside them, in the same run: Stable-Baselines3's TD3 and sb3-contrib's
-TRPO on the pybullet reference (`experiments.peers`), and the machine's float32 matmul
-rate at the updates' shapes and at 2048^3 (its peak), which the learners' FLOP/s are
-divided by (`shrl_jax.bench_trainer.flop_fraction`).
+the process's peak RSS; td3 and trpo (one per peer family) also at 16 seeds on 2
+simulated CPU devices (`XLA_FLAGS=--xla_force_host_platform_device_count=2`, both cores),
+td3 also on car_run. Beside them, in the same run: Stable-Baselines3's TD3 and
+sb3-contrib's TRPO on the pybullet reference (`experiments.peers`; BallRun and CarRun),
+the machine's float32 matmul rate at the updates' shapes and at 2048^3 (its peak), which
+the learners' FLOP/s are divided by (`shrl_jax.bench_trainer.flop_fraction`), and TD3's
+update timed alone (`shrl_jax.bench_trainer.td3_update_speed`).
+
+Results: the section of BENCHMARKS.md, and every raw figure in
+runs/bench/trainers-<time>.json.
 
 Each measurement is a fresh subprocess pinned with taskset to one core, under a timeout.
 Two run at once, one per core, so their compiles overlap; a file lock makes every timed
@@ -21,7 +25,9 @@ which other processes used more than a quarter of a core is discarded and repeat
 a figure with fewer is marked with "~" and the table says how many were clean.
 
 `--quick`: 16 seeds (and 1 seed for td3), 2 devices for td3 only, peers on BallRun only,
-shorter repeats; compiled programs come from the persistent cache when present.
+shorter chunks, disturbed repeats flagged rather than replaced. Compiled programs come
+from the persistent cache when present: the first run on a machine compiles each
+program (minutes each for the car and HIRO), later runs load them.
 """
 
 from __future__ import annotations
@@ -55,18 +61,6 @@ def _base(algo: str) -> str:
     return algo.removeprefix("safe_")
 
 
-def die_with_parent() -> None:
-    """preexec_fn: the child gets SIGTERM when the thread that started it ends (Linux),
-    so stopping the benchmark stops its measurements too."""
-    import ctypes
-    import signal
-
-    try:
-        ctypes.CDLL("libc.so.6").prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-
-
 def _run_json(cmd: list[str], env: dict, timeout: float) -> dict:
     """Runs `cmd`; its last stdout line as JSON, or {"error": ...}."""
     try:
@@ -77,7 +71,6 @@ def _run_json(cmd: list[str], env: dict, timeout: float) -> dict:
             cwd=ROOT,
             timeout=timeout,
             env=env,
-            preexec_fn=die_with_parent,
         )
     except subprocess.TimeoutExpired:
         return {"error": f"timed out after {timeout:.0f} s"}
@@ -101,6 +94,8 @@ class Jobs:
         self.lock = tempfile.NamedTemporaryFile(prefix="shrl-bench-lock-", delete=False)
         # Every subprocess (ours, the peers, the matmul) shares this lock file.
         os.environ["SHRL_BENCH_LOCK"] = self.lock.name
+        # Measurements end with this process (`bench_trainer.die_with_parent`).
+        os.environ["SHRL_BENCH_PARENT"] = str(os.getpid())
         self.env = dict(os.environ)
         self.cores = _cores()
 
@@ -719,6 +714,9 @@ def bench_trainers(quick: bool, only: tuple[str, ...] = ()) -> str:
 
 def main(argv: list[str]) -> int:
     if argv[:1] == ["_matmul"]:
+        from shrl_jax.bench_trainer import die_with_parent
+
+        die_with_parent()
         print(json.dumps(_matmul_worker()))
         return 0
     only = tuple(

@@ -267,8 +267,6 @@ def measure(
         "MKL_NUM_THREADS": str(threads),
     }
     try:
-        from experiments.bench_trainers import die_with_parent
-
         out = subprocess.run(
             cmd,
             capture_output=True,
@@ -276,7 +274,6 @@ def measure(
             cwd=ROOT,
             timeout=timeout,
             env=env,
-            preexec_fn=die_with_parent,
         )
     except subprocess.TimeoutExpired:
         return {
@@ -307,6 +304,9 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
+    from shrl_jax.bench_trainer import die_with_parent
+
+    die_with_parent()
     import torch
 
     # Same thread count as ours (the caller pins the process to as many cores).

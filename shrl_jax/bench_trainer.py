@@ -118,6 +118,25 @@ def timed_repeats(run_once, repeats: int, max_tries: int | None = None) -> list[
     return out
 
 
+def die_with_parent() -> None:
+    """In a measurement subprocess: get SIGTERM when the benchmark that started it
+    ($SHRL_BENCH_PARENT) ends (Linux PR_SET_PDEATHSIG), so stopping the benchmark stops
+    its measurements. Set here, after exec, not in a preexec_fn: forking a process
+    that runs JAX threads and then running Python before exec can deadlock."""
+    parent = os.environ.get("SHRL_BENCH_PARENT")
+    if not parent:
+        return
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6").prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != int(parent):  # the benchmark ended before the prctl
+        os._exit(1)
+
+
 def load_average() -> float:
     return os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
 
@@ -777,6 +796,7 @@ def main(argv: list[str]) -> int:
     per process; MAX_TRIES 0: up to twice REPEATS when repeats are disturbed)."""
     import json
 
+    die_with_parent()
     algo, env, seeds = argv[0], argv[1], int(argv[2])
     repeats = int(argv[3]) if len(argv) > 3 else 3
     chunk = int(argv[4]) if len(argv) > 4 else 2000

@@ -300,3 +300,31 @@ def test_chunk_size_by_hand():
     # TRPO, 16 seeds x 16 envs, 128-step rollouts, no warm-up: one rollout.
     assert bt.chunk_size(2000, 256, 128, 0, 3) == 128
     assert bt.chunk_size(100_000, 16, 128, 0, 3) == 128 * 64  # 48.8 quanta -> 64
+
+
+def test_render_without_peers_or_matmul_and_with_a_failed_run():
+    res = {
+        "quick": False,
+        "algos": ["td3"],
+        "have_peers": False,
+        "peer_versions": {},
+        "load_average": [0.0, 0.0],
+        "wall_s": 60.0,
+        "matmul": {"error": "timed out after 600 s"},
+        "ours": [
+            _ours("td3", 1, 1500.0),
+            {
+                "algo": "td3",
+                "env": "ball_run",
+                "seeds": 64,
+                "devices": 1,
+                "error": "timed out after 1500 s",
+            },
+        ],
+        "peers": [],
+    }
+    text = bench_trainers.render(res, "test machine")
+    assert "The peers are not installed" in text
+    assert "td3 seeds=64 devices=1: failed (timed out after 1500 s)" in text
+    assert "The matmul measurement failed" in text
+    assert "| td3 | 1 | 1 | 1,500 |" in text
