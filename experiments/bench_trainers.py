@@ -25,7 +25,7 @@ which other processes used more than a quarter of a core is discarded and repeat
 a figure with fewer is marked with "~" and the table says how many were clean.
 
 `--quick`: 16 seeds (and 1 seed for td3), 2 devices for td3 only, peers on BallRun only,
-shorter chunks, disturbed repeats flagged rather than replaced. Compiled programs come
+disturbed repeats flagged rather than replaced. Compiled programs come
 from the persistent cache when present: the first run on a machine compiles each
 program (minutes each for the car and HIRO), later runs load them.
 """
@@ -278,7 +278,9 @@ def run(quick: bool, only: tuple[str, ...] = ()) -> dict:
     repeats = 3
     # Quick: no extra repeats to replace disturbed ones (they are flagged instead).
     jobs = Jobs(max_tries=repeats if quick else 0)
-    chunk = 1000 if quick else 2000
+    # The same chunks in both modes, so a full run reuses the quick run's programs
+    # from the persistent cache (compiling is most of a cold run).
+    chunk = 2000
     have_peers = peers_mod.available()
     td3_size, trpo_size = (500, 1) if quick else (1500, 2)
     load_start = os.getloadavg()[0]
