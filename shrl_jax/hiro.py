@@ -51,10 +51,25 @@ rolls at up to ~12 m/s, 2 m per window, so +-0.3 obs units (+-3 m) lets the high
 ask for full speed in any direction at any speed it can reach, and still for small
 corrections; the car reaches ~3.5 m/s, 0.6 m per window: +-0.1 (+-1 m).
 
-Memory per seed (float32): a low transition holds 2 * O + A + 2 numbers (ball: 18, 72
-bytes; 200k = 14 MB); a high window holds (c + 2) * O + c * A + k + 3 numbers (ball, c =
-10: 109, 436 bytes; 200k = 87 MB). Both buffers are capped at what the run can fill
-(`low_capacity`, `high_capacity`): a 300k-step run holds 30k windows per env, 13 MB.
+Defaults (`HIROConfig`), measured on ball_run with 3 seeds and 40k steps (final return:
+the mean of each seed's last 10 training episodes, then over seeds, with a 95% CI):
+
+* The paper's learning rates (actor 1e-4, critic 1e-3) and the Huber critic loss of
+  HIRO's TF code: HIRO 1075 +- 45, against 959 +- 408 with MSE and actor lr 3e-4.
+* The low level observes the absolute xy (`low_sees_xy`, not HIRO's choice for its ant
+  tasks): with the shield between it and the env, what an action does depends on how
+  close the walls are, and a low level that cannot see them learns a compromise (at a
+  wall it pushed mostly into it and barely forward). safe-HIRO 881 +- 485 with xy,
+  572 +- 464 without.
+* Exploration noise 0.2 of the half-range at both levels: the returns are those of the
+  exploring policy, and more high-level noise cost more than it taught (safe-HIRO:
+  723 at 0.5, 547 at 1.0).
+
+Memory per seed (float32): a low transition holds 2 * (O + k) + A + 2 numbers (ball: 22,
+88 bytes; 200k = 18 MB; O + k less each without xy); a high window holds
+(c + 2) * O + c * A + k + 3 numbers (ball, c = 10: 109, 436 bytes; 200k = 87 MB). Both
+buffers are capped at what the run can fill (`low_capacity`, `high_capacity`): a
+150k-step run holds 150k low transitions (13 MB) and 16k windows (7 MB) per env.
 """
 
 from __future__ import annotations
@@ -108,17 +123,27 @@ class HIROConfig:
     """Candidate goals: the stored one, s_{t+c} - s_t, and the rest Gaussian draws."""
     relabel_std: float = 0.5
     """Std of the Gaussian candidates, in units of goal_range."""
-    low_sees_xy: bool = False
-    """Whether the low level observes the absolute xy (obs[0:2]); its task needs not."""
+    low_sees_xy: bool = True
+    """Whether the low level observes the absolute xy (obs[0:2]); see the module doc."""
     low: TD3Config = dataclasses.field(
         default_factory=lambda: TD3Config(
-            hidden=(64, 64), batch_size=128, buffer_size=200_000, expl_noise=0.2
+            hidden=(64, 64),
+            actor_lr=1e-4,
+            batch_size=128,
+            buffer_size=200_000,
+            expl_noise=0.2,
+            critic_loss="huber",
         )
     )
     """Low-level TD3 (acts in the env; random actions for its warmup_steps)."""
     high: TD3Config = dataclasses.field(
         default_factory=lambda: TD3Config(
-            hidden=(64, 64), batch_size=100, buffer_size=200_000, expl_noise=0.2
+            hidden=(64, 64),
+            actor_lr=1e-4,
+            batch_size=100,
+            buffer_size=200_000,
+            expl_noise=0.2,
+            critic_loss="huber",
         )
     )
     """High-level TD3 (action: the goal); updates_per_step counts per c steps."""
@@ -157,11 +182,13 @@ def validate(cfg: RunConfig) -> None:
 def run_defaults(env_name: str) -> dict:
     """Dotted RunConfig keys that `algo=hiro` / `algo=safe_hiro` set for a task.
 
-    Measured on ball_run (README / BENCHMARKS.md, "HIRO"); the goal range follows the
-    agent's reach per window (module docstring).
+    The goal range follows the agent's reach per window (module docstring). Steps: on
+    ball_run both reach a return of ~1,000 in 15-20k steps; 150k (600 episodes) is the
+    measured run (3 seeds pinned to one core: ~12 min). The car runs the paper's
+    length (~2,000 episodes of 500 steps).
     """
     goal_range = 0.1 if env_name.startswith("car") else 0.3
-    steps = 1_000_000 if env_name.startswith("car") else 300_000
+    steps = 1_000_000 if env_name.startswith("car") else 150_000
     return {
         "steps": steps,
         "num_envs": 1,

@@ -431,3 +431,37 @@ def test_same_seed_same_metrics_seeds_differ_no_nans(run):
     w0 = _windows(state, 0).goal
     w1 = _windows(state, 1).goal
     assert not np.array_equal(w0, w1)
+
+
+# LEARNING ON BALL_RUN (slow) ------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_safe_hiro_learns_ball_run_and_keeps_the_continuous_cost_negative():
+    """safe-HIRO with the task's cost model (cache, trained on first use) and the
+    run defaults: it moves toward the goal and stays inside the corridor."""
+    from shrl_jax import configs
+    from shrl_jax.trainer import make_env
+
+    cfg = configs.unflatten(
+        RunConfig(),
+        {
+            **hiro.run_defaults("ball_run"),
+            "env": "ball_run",
+            "algo": "safe_hiro",
+            "seeds": 2,
+            "steps": 20_000,
+            "chunk_steps": 20_000,
+        },
+    )
+    trainer = make_train(cfg, make_env(cfg))
+    _, m = jax.jit(trainer.train)(seed_keys(cfg))
+    done = np.asarray(m["episode/done"]) > 0
+    for s in range(cfg.seeds):
+        ret = np.asarray(m["episode/return"])[s][done[s]]
+        cost = np.asarray(m["episode/cost_continuous"])[s][done[s]]
+        assert len(ret) == cfg.steps // 250
+        assert ret[-10:].mean() > 400, ret[-10:]  # random actions: about -100
+        assert np.mean(cost[len(cost) // 2 :] < 0) >= 0.9, cost
+    for name, value in m.items():
+        assert np.all(np.isfinite(np.asarray(value))), name
