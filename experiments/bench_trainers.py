@@ -2,6 +2,7 @@
 
     python -m experiments.bench trainers [--quick]       (writes BENCHMARKS.md)
     python -m experiments.bench_trainers [--quick] [only=td3,trpo]   (prints it only)
+    python -m experiments.bench_trainers render=runs/bench/trainers-<time>.json
 
 For every algorithm registered in `shrl_jax.trainer.ALGOS`, on ball_run (preset bsg14,
 the version the pybullet reference ships), at 1, 4, 16 and 64 vmapped seeds: env steps/s
@@ -24,8 +25,8 @@ which other processes used more than a quarter of a core is discarded and repeat
 (`shrl_jax.bench_trainer.disturbance`). Figures are medians of at least 3 clean repeats;
 a figure with fewer is marked with "~" and the table says how many were clean.
 
-`--quick`: 16 seeds (and 1 seed for td3), 2 devices for td3 only, peers on BallRun only,
-disturbed repeats flagged rather than replaced. Compiled programs come
+`--quick`: 16 seeds (and 1 seed for td3), no 2-device run, peers on BallRun only, the
+matmul measured once, disturbed repeats flagged rather than replaced. Compiled programs come
 from the persistent cache when present: the first run on a machine compiles each
 program (minutes each for the car and HIRO), later runs load them.
 """
@@ -250,7 +251,7 @@ def plan(algos: tuple[str, ...], quick: bool) -> dict:
     if quick:
         ours = [(a, "ball_run", COMPARE_SEEDS, 1) for a in algos]
         ours.insert(0, (algos[0], "ball_run", 1, 1))
-        two = [(algos[0], "ball_run", COMPARE_SEEDS, 2)]
+        two = []  # 2 devices: the full run (it runs alone, on both cores)
         peer_envs = ("ball_run",)
     else:
         ours = [(a, "ball_run", s, 1) for a in algos for s in SEED_COUNTS]
@@ -318,9 +319,10 @@ def run(quick: bool, only: tuple[str, ...] = ()) -> dict:
         results.append(
             ("ours", jobs.ours(algo, env, seeds, repeats, chunk, all_cores, dev))
         )
-    # The matmul again at the end: the peak is the better of the two (a busy moment
-    # only lowers it, and a low peak would overstate every fraction).
-    results.append(("matmul", jobs.matmul(str(jobs.cores[0]))))
+    # The matmul again at the end (full run): the peak is the better of the two (a
+    # busy moment only lowers it, and a low peak would overstate every fraction).
+    if not quick:
+        results.append(("matmul", jobs.matmul(str(jobs.cores[0]))))
     out = {"ours": [], "peers": [], "matmul": {}, "matmul_runs": []}
     for kind, r in results:
         if kind == "matmul":
@@ -693,10 +695,20 @@ def render(res: dict, machine: str) -> str:
     else:
         lines.append("The matmul measurement failed: " + str(mm.get("error")))
     lines.append("")
+    measured = [r for r in ours if "error" not in r]
+    disturbed = [r for r in measured if r["learn"]["flagged"]]
+    if disturbed:
+        lines.append(
+            f"{len(disturbed)} of {len(measured)} measurements of ours (and the figures "
+            "marked `~` elsewhere) had fewer than 3 clean repeats: other processes used "
+            "the machine while they ran, so they are medians of disturbed repeats, "
+            "likely low, and the matmul peak with them."
+        )
+        lines.append("")
     if quick:
         lines.append(
-            "Quick run: fewer seed counts, 2 devices for one algorithm, peers on "
-            "BallRun only."
+            "Quick run: fewer seed counts, peers on BallRun only (the full run adds "
+            "1, 4 and 64 seeds for every algorithm, CarRun and 2 devices)."
         )
         lines.append("")
     return "\n".join(lines)
@@ -707,14 +719,22 @@ def bench_trainers(quick: bool, only: tuple[str, ...] = ()) -> str:
     from experiments.bench import machine_stamp
 
     res = run(quick, only)
+    res["machine"] = machine_stamp()
     out = ROOT / "runs" / "bench"
     out.mkdir(parents=True, exist_ok=True)
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     (out / f"trainers-{stamp}.json").write_text(json.dumps(res, indent=1))
-    return render(res, machine_stamp())
+    return render(res, res["machine"])
 
 
 def main(argv: list[str]) -> int:
+    if argv[:1] and argv[0].startswith("render="):
+        # Re-renders a run's section from its raw JSON, without measuring again.
+        from experiments.bench import machine_stamp
+
+        res = json.loads(Path(argv[0][len("render=") :]).read_text())
+        print(render(res, res.get("machine") or machine_stamp()))
+        return 0
     if argv[:1] == ["_matmul"]:
         from shrl_jax.bench_trainer import die_with_parent
 

@@ -213,6 +213,7 @@ def test_render_tables_and_verdicts():
     assert row.split("|")[7].strip() == "0.05"  # 1/32,000 s vs 1/1,500 s per seed-step
     assert "0.90x" in text  # 2 devices vs 1: 28,800 / 32,000 env steps/s
     assert "400 us per seed-update at 1 seed (70 GFLOP/s, 70% of the peak" in text
+    assert "1 of 4 measurements of ours" in text
 
 
 def test_best_matmul_prefers_clean_then_faster():
