@@ -52,6 +52,8 @@ TARGET = {"td3": 5.0, "trpo": 20.0}
 COMPARE_SEEDS = 16
 OFF_POLICY = ("td3", "hiro")
 JOB_TIMEOUT = 1500.0
+BIG_SEEDS = 64
+"""Runs with this many seeds go one at a time (HIRO at 64 seeds: ~8 GB of RSS)."""
 
 
 def _cores() -> list[int]:
@@ -182,8 +184,10 @@ class Jobs:
         return r
 
     def parallel(self, tasks: list) -> list:
-        """Runs `tasks` (callables taking a core) one per core at a time, in order."""
+        """Runs `tasks` (callables taking a core) one per core at a time, in order;
+        tasks with a true `big` attribute one at a time."""
         import queue
+        import threading
 
         free: queue.Queue = queue.Queue()
         for c in self.cores:
@@ -197,9 +201,32 @@ class Jobs:
             finally:
                 free.put(core)
 
+        big = threading.Semaphore(1)
+
+        def run_gated(i):
+            # One job of BIG_SEEDS seeds at a time: HIRO's 64 seeds take ~8 GB each.
+            if getattr(tasks[i], "big", False):
+                with big:
+                    run(i)
+            else:
+                run(i)
+
         with ThreadPoolExecutor(len(self.cores)) as pool:
-            list(pool.map(run, range(len(tasks))))
+            list(pool.map(run_gated, range(len(tasks))))
         return results
+
+
+def job_order(jobs: list[tuple]) -> list[tuple]:
+    """Our runs (algo, env, seeds, devices) in the order they start: the largest seed
+    counts first (their long compiles overlap the rest), each followed by a small one,
+    so two of the largest rarely run side by side (memory: see BIG_SEEDS)."""
+    by_size = sorted(jobs, key=lambda x: -x[2])
+    big = [j for j in by_size if j[2] >= BIG_SEEDS]
+    small = [j for j in by_size if j[2] < BIG_SEEDS]
+    out = []
+    for i in range(max(len(big), len(small))):
+        out += big[i : i + 1] + small[i : i + 1]
+    return out
 
 
 def best_matmul(runs: list[dict]) -> dict:
@@ -302,14 +329,13 @@ def run(quick: bool, only: tuple[str, ...] = ()) -> dict:
                     jobs.peer(peer, peers_mod.ENV_IDS[env], size, repeats, core),
                 )
             )
-    # Largest first, so the long compiles overlap.
-    for algo, env, seeds, dev in sorted(p["ours"], key=lambda x: -x[2]):
-        tasks.append(
-            lambda core, a=algo, e=env, s=seeds: (
-                "ours",
-                jobs.ours(a, e, s, repeats, chunk, core),
-            )
-        )
+    for algo, env, seeds, dev in job_order(p["ours"]):
+
+        def task(core, a=algo, e=env, s=seeds):
+            return "ours", jobs.ours(a, e, s, repeats, chunk, core)
+
+        task.big = seeds >= BIG_SEEDS
+        tasks.append(task)
     results = jobs.parallel(tasks)
     # 2 devices use both cores: alone.
     all_cores = ",".join(str(c) for c in jobs.cores)

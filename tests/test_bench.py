@@ -329,3 +329,12 @@ def test_render_without_peers_or_matmul_and_with_a_failed_run():
     assert "td3 seeds=64 devices=1: failed (timed out after 1500 s)" in text
     assert "The matmul measurement failed" in text
     assert "| td3 | 1 | 1 | 1,500 |" in text
+
+
+def test_job_order_interleaves_the_largest():
+    jobs = [(a, "ball_run", s, 1) for a in ("td3", "hiro") for s in (1, 4, 16, 64)]
+    order = bench_trainers.job_order(jobs)
+    assert sorted(order) == sorted(jobs)
+    seeds = [j[2] for j in order]
+    assert seeds[0] == 64 and seeds[1] != 64 and seeds[2] == 64
+    assert all(not (a == b == 64) for a, b in zip(seeds, seeds[1:]))
