@@ -84,13 +84,7 @@ from flax import struct
 
 from envs_mjx.wrappers import wrap_for_training
 from shrl_jax import replay
-from shrl_jax.rollout import (
-    Trainer,
-    env_health_metrics,
-    episode_metrics,
-    make_loop,
-    step_envs,
-)
+from shrl_jax.rollout import Trainer, make_loop, step_envs, step_metrics
 from shrl_jax.td3 import CRITIC_LOSSES, TD3, TD3Config, TD3State, Transition
 
 if TYPE_CHECKING:
@@ -623,15 +617,7 @@ def make_hiro_train(cfg: RunConfig, env, shield: Shield) -> Trainer:
             high_buffer,
             k_high,
         )
-        metrics = {
-            **episode_metrics(nxt),
-            "train/reward": jnp.mean(nxt.reward, axis=1),
-            **env_health_metrics(nxt),
-            **low_m,
-            **high_m,
-            **hiro_m,
-            **{name: jnp.mean(v, axis=1) for name, v in safety_m.items()},
-        }
+        metrics = step_metrics(nxt, safety_m, low_m, high_m, hiro_m)
         state = HIROState(
             env=nxt,
             low=agent_low,

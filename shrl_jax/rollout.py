@@ -66,14 +66,25 @@ def episode_metrics(nxt) -> dict:
     }
 
 
-def env_health_metrics(nxt) -> dict:
-    """Per seed: the fraction of this step's actions that were non-finite (the env
-    replaced them by zero) and of physics steps that diverged (the env kept the old
-    state). Jitted code cannot raise; these make such failures visible."""
-    return {
+def step_metrics(nxt, safety_metrics: dict, *algo_metrics: dict) -> dict:
+    """The metrics every algorithm's step reports, each [seed, ...]: the episode metrics
+    (`episode_metrics`), the mean reward, the env's health, the shield's per-action
+    metrics averaged over each seed's envs, and the algorithm's own (already per seed).
+
+    Health: the fraction of this step's actions that were non-finite (the env replaced
+    them by zero) and of physics steps that diverged (the env kept the old state).
+    Jitted code cannot raise; these make such failures visible.
+    """
+    metrics = {
+        **episode_metrics(nxt),
+        "train/reward": jnp.mean(nxt.reward, axis=1),
         "train/invalid_action": jnp.mean(nxt.metrics["invalid_action"], axis=1),
         "train/physics_diverged": jnp.mean(nxt.metrics["physics_diverged"], axis=1),
+        **{k: jnp.mean(v, axis=1) for k, v in safety_metrics.items()},
     }
+    for extra in algo_metrics:
+        metrics.update(extra)
+    return metrics
 
 
 def make_loop(

@@ -45,13 +45,7 @@ from shrl_jax import replay
 from shrl_jax import shield as shield_lib
 from shrl_jax import trpo as trpo_lib
 from shrl_jax.hiro import HIROConfig
-from shrl_jax.rollout import (
-    Trainer,
-    env_health_metrics,
-    episode_metrics,
-    make_loop,
-    step_envs,
-)
+from shrl_jax.rollout import Trainer, make_loop, step_envs, step_metrics
 from shrl_jax.shield import SafetyConfig, Shield
 from shrl_jax.td3 import TD3, TD3Config, TD3State, Transition
 from shrl_jax.trpo import TRPOConfig
@@ -245,13 +239,7 @@ def make_td3_train(cfg: RunConfig, env, shield: Shield) -> Trainer:
             buffer,
             k_learn,
         )
-        metrics = {
-            **episode_metrics(nxt),
-            "train/reward": jnp.mean(nxt.reward, axis=1),
-            **env_health_metrics(nxt),
-            **learn_m,
-            **{k: jnp.mean(v, axis=1) for k, v in safety_m.items()},
-        }
+        metrics = step_metrics(nxt, safety_m, learn_m)
         return SeedState(env=nxt, agent=agent, buffer=buffer, key=key), metrics
 
     return make_loop(cfg, algo, init, real_step, total)

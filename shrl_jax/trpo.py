@@ -508,12 +508,7 @@ def make_trpo_train(cfg: RunConfig, env, shield) -> Trainer:
     complete rollout of the run are collected but never learnt from.
     """
     from envs_mjx.wrappers import wrap_for_training
-    from shrl_jax.rollout import (
-        env_health_metrics,
-        episode_metrics,
-        make_loop,
-        step_envs,
-    )
+    from shrl_jax.rollout import make_loop, step_envs, step_metrics
 
     validate(cfg)
     venv = wrap_for_training(env)
@@ -582,13 +577,7 @@ def make_trpo_train(cfg: RunConfig, env, shield) -> Trainer:
             rollout,
             k_learn,
         )
-        metrics = {
-            **episode_metrics(nxt),
-            "train/reward": jnp.mean(nxt.reward, axis=1),
-            **env_health_metrics(nxt),
-            **learn_m,
-            **{k: jnp.mean(v, axis=1) for k, v in safety_m.items()},
-        }
+        metrics = step_metrics(nxt, safety_m, learn_m)
         return SeedState(env=nxt, agent=agent, rollout=rollout, key=key), metrics
 
     return make_loop(cfg, algo, init, real_step, cfg.iterations)
