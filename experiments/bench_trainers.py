@@ -64,7 +64,7 @@ def _base(algo: str) -> str:
     return algo.removeprefix("safe_")
 
 
-def _run_json(cmd: list[str], env: dict, timeout: float) -> dict:
+def run_json(cmd: list[str], env: dict, timeout: float) -> dict:
     """Runs `cmd`; its last stdout line as JSON, or {"error": ...}."""
     try:
         out = subprocess.run(
@@ -133,7 +133,7 @@ class Jobs:
             str(self.max_tries),
         ]
         t0 = time.perf_counter()
-        r = _run_json(cmd, env_vars, JOB_TIMEOUT)
+        r = run_json(cmd, env_vars, JOB_TIMEOUT)
         r.update(
             job_s=round(time.perf_counter() - t0, 1),
             core=core,
@@ -179,7 +179,7 @@ class Jobs:
             "experiments.bench_trainers",
             "_matmul",
         ]
-        r = _run_json(cmd, self.env, 600)
+        r = run_json(cmd, self.env, 600)
         print("  matmul: " + (r.get("error") or "ok"), flush=True)
         return r
 

@@ -31,12 +31,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
 PEERS = ("td3", "trpo")
 ENV_IDS = {"ball_run": "SafetyBallRun-v0", "car_run": "SafetyCarRun-v0"}
 PACKAGES = (
@@ -266,25 +263,12 @@ def measure(
         "OMP_NUM_THREADS": str(threads),
         "MKL_NUM_THREADS": str(threads),
     }
-    try:
-        out = subprocess.run(
-            cmd,
-            capture_output=True,
-            text=True,
-            cwd=ROOT,
-            timeout=timeout,
-            env=env,
-        )
-    except subprocess.TimeoutExpired:
-        return {
-            "peer": peer,
-            "env_id": env_id,
-            "error": f"timed out after {timeout:.0f} s",
-        }
-    if out.returncode != 0:
-        tail = out.stderr.strip().splitlines()[-1:] or ["no output"]
-        return {"peer": peer, "env_id": env_id, "error": tail[0][:300]}
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    from experiments.bench_trainers import run_json
+
+    result = run_json(cmd, env, timeout)
+    if "error" in result:
+        return {"peer": peer, "env_id": env_id, **result}
+    return result
 
 
 def main(argv: list[str] | None = None) -> int:
