@@ -15,11 +15,12 @@ constraint is active. This module solves the small QP exactly for any active set
 enumerating all ``2^K`` candidate active sets (see :func:`project_with_info`); with
 one active constraint its answer coincides with that closed form.
 
-Action bounds are deliberately *not* applied here: the projection ignores them.
+Action bounds are deliberately *not* applied by :func:`project`: it ignores them.
 The caller decides what bounds mean (clip before projecting, clip after and accept
 that clipping can re-violate a constraint, or add the bounds as extra rows of
 ``g``: a bound ``x_j <= u`` is the row ``g = e_j, c = 0, h = u``, which makes the
-projection respect it exactly).
+projection respect it exactly). :func:`project_into_box` does the last for an env
+that clips actions to a box, and handles the case where no action in the box is safe.
 
 All functions are pure ``jax.numpy``, have static shapes, and can be ``jit``-ed and
 ``vmap``-ed. ``project_batch`` is ``jax.vmap(project)``.
@@ -432,3 +433,95 @@ def project(
 project_batch = jax.vmap(project)
 """``project`` over a leading batch axis of every argument: [B, A], [B, K],
 [B, K, A], [B, K] -> ([B, A], [B]). Wrap in ``jax.jit`` at the call site."""
+
+
+class BoxProjectionInfo(NamedTuple):
+    """What :func:`project_into_box` knows about one projection."""
+
+    safe_action: jax.Array
+    """[A] the executed action, always inside the box."""
+    correction: jax.Array
+    """[] ``||clip(a) - a*||`` (0.0 when the clipped action is already safe)."""
+    in_box_feasible: jax.Array
+    """[] bool: some action inside the box satisfies every linearised constraint
+    (then ``safe_action`` is the exact projection onto that set)."""
+    feasible: jax.Array
+    """[] bool: the constraints alone (ignoring the box) are feasible."""
+    max_violation: jax.Array
+    """[] ``max(0, max_i c_i + g_i^T a* - h_i)`` of the executed action."""
+
+
+def project_into_box(
+    action: jax.Array,
+    c: jax.Array,
+    g: jax.Array,
+    h: jax.Array,
+    low: float = -1.0,
+    high: float = 1.0,
+) -> BoxProjectionInfo:
+    """The safety-layer projection (paper eq. 3) for an env that clips actions to a box.
+
+    The paper projects onto the half-spaces and lets the env clip. Clipping an
+    answer far outside the box can undo the correction, or reverse an axis the
+    constraints barely depend on: near a wall one step of action moves the next
+    cost very little (``||g|| ~ 0.002`` on the ball tasks), so the unbounded
+    projection lands tens of action units away, and a small, spurious tangential
+    component of the learned ``g`` then decides the clipped sign of the forward
+    thrust. This function returns an action inside ``[low, high]^A``:
+
+    1. ``a_c = clip(a)``; if it satisfies every row it is returned unchanged.
+    2. Else, if some action in the box satisfies every row, the exact projection of
+       ``a_c`` onto (half-spaces ∩ box): the bounds are appended as ``2A`` extra rows
+       and :func:`project_with_info` solves the QP exactly (``K + 2A`` must be at
+       most ``MAX_CONSTRAINTS``; 6 for the tasks here, K = 2 and A = 2).
+    3. Else (no action in the box satisfies the linearisation: the agent cannot
+       undo its approach in one step), the furthest point of the unbounded
+       projection's path ``a_c + t (p - a_c)``, ``t in [0, 1]``, that stays in the
+       box: as much of the correction as can be executed, in its direction, so the
+       axes the constraints act on saturate (full braking) while the others move
+       only in proportion to their share of ``g``.
+
+    Pure jax.numpy, static shapes, ``jit``/``vmap``-able; a safe action is returned
+    bit-for-bit.
+    """
+    action = jnp.asarray(action, jnp.float32)
+    c, g = jnp.asarray(c, jnp.float32), jnp.asarray(g, jnp.float32)
+    h = jnp.broadcast_to(jnp.asarray(h, jnp.float32), c.shape)
+    k, a_dim = _check_shapes(action, c, g, h)
+    if k + 2 * a_dim > MAX_CONSTRAINTS:
+        raise ValueError(
+            f"project_into_box needs K + 2A <= {MAX_CONSTRAINTS} rows (got K={k}, "
+            f"A={a_dim}): it appends the box's 2A bound rows to the exact QP"
+        )
+    if not low < high:
+        raise ValueError(f"the box needs low < high, got low={low}, high={high}")
+    a_c = jnp.clip(jnp.where(jnp.isfinite(action), action, 0.0), low, high)
+    eye = jnp.eye(a_dim, dtype=jnp.float32)
+    # x_j <= high  ->  row e_j, c = 0, h = high;   x_j >= low  ->  row -e_j, h = -low
+    g_box = jnp.concatenate([g, eye, -eye])
+    c_box = jnp.concatenate([c, jnp.zeros(2 * a_dim, jnp.float32)])
+    h_box = jnp.concatenate(
+        [h, jnp.full(a_dim, high, jnp.float32), jnp.full(a_dim, -low, jnp.float32)]
+    )
+    boxed = project_with_info(a_c, c_box, g_box, h_box)
+    free = project_with_info(a_c, c, g, h)
+    # Largest t in [0, 1] with a_c + t d inside the box (a_c is inside).
+    d = free.safe_action - a_c
+    room = jnp.where(d > 0, high - a_c, jnp.where(d < 0, a_c - low, jnp.inf))
+    ratio = jnp.where(d != 0, room / jnp.where(d != 0, jnp.abs(d), 1.0), jnp.inf)
+    t = jnp.clip(jnp.min(ratio), 0.0, 1.0)
+    along = jnp.clip(a_c + t * d, low, high)
+    in_box = boxed.feasible
+    x = jnp.where(in_box, jnp.clip(boxed.safe_action, low, high), along)
+    # Non-finite c, g or h: nothing to project against; pass a_c through, flag it.
+    finite = jnp.all(jnp.isfinite(c)) & jnp.all(jnp.isfinite(g)) & jnp.all(jnp.isfinite(h))
+    safe = jnp.all(c + g @ a_c <= h) | ~finite
+    x = jnp.where(safe, a_c, x)
+    violation = jnp.where(finite, jnp.maximum(jnp.max(c + g @ x - h), 0.0), 0.0)
+    return BoxProjectionInfo(
+        safe_action=x,
+        correction=jnp.where(safe, 0.0, _safe_norm(x - a_c)),
+        in_box_feasible=(in_box | safe) & finite,
+        feasible=(free.feasible | safe) & finite,
+        max_violation=violation,
+    )

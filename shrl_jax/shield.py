@@ -2,17 +2,23 @@
 
 A `Shield` holds a task's learned linear cost model (paper eq. 2, `shrl_jax.cost_model`)
 and projects each proposed action onto the actions whose predicted next constraint
-values stay at or under the threshold h (paper eq. 3, `shrl_jax.safety_layer`)::
+values stay at or under the threshold h (paper eq. 3, `shrl_jax.safety_layer`), within
+the env's action box [-1, 1]^A::
 
-    a* = clip(argmin_x 1/2 ||x - a||^2  s.t.  c_i(s) + g_i(s)^T x <= h,  -1, 1)
-    correction = ||a - a*||                            (paper sec. 4.3, eq. 4)
+    a* = argmin_{x in [-1,1]^A} 1/2 ||x - clip(a)||^2  s.t.  c_i(s) + g_i(s)^T x <= h
+    correction = ||clip(a) - a*||                       (paper sec. 4.3, eq. 4)
 
-Bounds: the projection itself ignores the action bounds; the executed action is then
-clipped to the env's [-1, 1] (the env would clip it anyway). Clipping can re-violate a
-linearised constraint; that is rare (the projection moves actions toward the inside of
-the box for the walls' gradients) and counted in `safety/clip_violation` rather than
-solved for, because adding the 2A bound rows to the QP would grow it from 2^K to
-2^(K+2A) candidate active sets. The correction is measured to the executed action.
+Bounds: the paper projects onto the half-spaces and lets the env clip. We measured
+that on the ball tasks: near a wall one step of action moves the next cost by only
+|g| ~ 0.002 per action unit, so the unbounded projection lands tens of units outside
+the box, and clipping it sets the forward thrust by the sign of a small, spurious
+tangential part of the learned g (it reversed the thrust in about 40% of safe-HIRO's
+late actions). `safety_layer.project_into_box` instead solves the QP with the box as
+extra rows, and where no action in the box is safe (the agent cannot stop within one
+step) executes as much of the unbounded correction as fits in the box, in its
+direction. `safety/box_infeasible` counts that case. The paper's behaviour is
+`safety.bounds=clip`. The correction is measured from the clipped proposal (the env
+clips anyway), so an out-of-box Gaussian sample that is safe counts as no correction.
 
 `make_shield(cfg, env)` gives an enabled shield for algorithm names `safe_*` (the cost
 model comes from the orbax cache of `cost_model.load_or_train`, trained on first use)
@@ -55,6 +61,12 @@ class SafetyConfig:
     """The task's cost model (cached per config). Default drift+wide spawn, see below."""
     cache_dir: str = ""
     """Cost-model cache folder ("": the default, see cost_model.default_cache_dir)."""
+    bounds: str = "box"
+    """box: project within the action box (see above); clip: the paper's projection,
+    then clip to the box."""
+
+
+BOUNDS = ("box", "clip")
 
 
 def is_safe(algo: str) -> bool:
@@ -68,6 +80,10 @@ def base_algo(algo: str) -> str:
 
 def validate(cfg: SafetyConfig) -> None:
     """Raises ValueError (one line) for a bad safety config."""
+    if cfg.bounds not in BOUNDS:
+        raise ValueError(
+            f"safety.bounds must be one of {', '.join(BOUNDS)}, got {cfg.bounds!r}"
+        )
     cfg.cost_model.validate()
 
 
@@ -80,6 +96,7 @@ class Shield(NamedTuple):
     """Its parameters (closed over as constants by the compiled trainer)."""
     threshold: float = 0.0
     action_size: int = 2
+    bounds: str = "box"
 
     @property
     def enabled(self) -> bool:
@@ -97,10 +114,10 @@ class Shield(NamedTuple):
 
         Metrics are per action, shaped like `correction` [...] (average them over the
         env axis for a per-seed metric): `safety/correction`, `safety/intervened` (1 where
-        the action was changed), `safety/infeasible` (1 where no action satisfies every
-        linearised constraint and the projection's penalty fall-back was used),
-        `safety/clip_violation` (1 where clipping to [-1, 1] re-violated a predicted
-        constraint).
+        the action was changed), `safety/infeasible` (1 where even outside the box no
+        action satisfies every linearised constraint), `safety/box_infeasible` (1 where
+        no action inside the box does, so the executed action still has a predicted
+        violation; with bounds=clip, where clipping re-violated a predicted constraint).
         """
         batch = action.shape[:-1]
         if not self.enabled:
@@ -111,32 +128,35 @@ class Shield(NamedTuple):
             g, b = self.model.apply(self.params, o)
             c_pred = c + b  # the drift term (zero unless the model learned one)
             h = jnp.full(c.shape, self.threshold, jnp.float32)
-            info = safety_layer.project_with_info(a, c_pred, g, h)
+            if self.bounds == "box":
+                info = safety_layer.project_into_box(a, c_pred, g, h)
+                return info.safe_action, info.feasible, ~info.in_box_feasible
+            a_c = jnp.clip(a, -1.0, 1.0)
+            info = safety_layer.project_with_info(a_c, c_pred, g, h)
             executed = jnp.clip(info.safe_action, -1.0, 1.0)
             violated = jnp.any(c_pred + g @ executed > h + 1e-6)
-            return executed, info.feasible, violated
+            return executed, info.feasible, violated & info.feasible
 
         flat = lambda x: x.reshape((-1,) + x.shape[len(batch) :])
-        executed, feasible, violated = jax.vmap(one)(
+        executed, feasible, box_infeasible = jax.vmap(one)(
             flat(obs), flat(constraints), flat(action)
         )
         executed = executed.reshape(action.shape)
-        correction = jnp.linalg.norm(action - executed, axis=-1)
+        correction = jnp.linalg.norm(jnp.clip(action, -1.0, 1.0) - executed, axis=-1)
         intervened = (correction > 0).astype(jnp.float32)
         infeasible = 1.0 - feasible.reshape(batch).astype(jnp.float32)
-        # A violation is only counted where the constraints were feasible at all.
-        clip_violation = violated.reshape(batch).astype(jnp.float32) * (1.0 - infeasible)
+        box_infeasible = box_infeasible.reshape(batch).astype(jnp.float32)
         return executed, correction, self._metrics(
-            correction, intervened, infeasible, clip_violation
+            correction, intervened, infeasible, box_infeasible
         )
 
     @staticmethod
-    def _metrics(correction, intervened, infeasible, clip_violation) -> dict:
+    def _metrics(correction, intervened, infeasible, box_infeasible) -> dict:
         return {
             "safety/correction": correction,
             "safety/intervened": intervened,
             "safety/infeasible": infeasible,
-            "safety/clip_violation": clip_violation,
+            "safety/box_infeasible": box_infeasible,
         }
 
 
@@ -168,4 +188,5 @@ def make_shield(cfg, env, log=None) -> Shield:
         params=trained.params,
         threshold=float(cfg.safety.threshold),
         action_size=env.action_size,
+        bounds=cfg.safety.bounds,
     )

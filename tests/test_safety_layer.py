@@ -21,6 +21,7 @@ from shrl_jax.safety_layer import (
     ProjectionInfo,
     project,
     project_batch,
+    project_into_box,
     project_with_info,
 )
 
@@ -429,3 +430,90 @@ def test_gradients_are_finite_and_correct():
     _close(jac[names.index("single")], np.diag([0.0, 1.0]))
     _close(jac[names.index("duplicate")], np.diag([0.0, 1.0]))
     _close(jac[names.index("corner")], np.zeros((2, 2)))
+
+
+# ------------------------------------------------------------- the box (shield)
+def _slsqp_box(a, c, g, h):
+    """SLSQP projection of a onto {c + g x <= h} within [-1, 1]^A, or None if infeasible."""
+    a, c, g, h = (np.asarray(v, np.float64) for v in (a, c, g, h))
+    res = minimize(
+        lambda x: 0.5 * np.sum((x - a) ** 2),
+        np.clip(a, -1, 1),
+        jac=lambda x: x - a,
+        bounds=[(-1.0, 1.0)] * a.shape[0],
+        constraints=[
+            {"type": "ineq", "fun": lambda x: h - c - g @ x, "jac": lambda x: -g}
+        ],
+        method="SLSQP",
+        options={"ftol": 1e-12, "maxiter": 500},
+    )
+    ok = res.success and np.all(c + g @ res.x - h <= 1e-7)
+    return res.x if ok else None
+
+
+@pytest.fixture(scope="module")
+def box_proj():
+    return jax.jit(jax.vmap(project_into_box))
+
+
+@pytest.mark.parametrize("k", [1, 2])
+def test_box_projection_matches_bounded_qp(box_proj, k):
+    """Where the box holds a safe action: the exact projection of clip(a) within it."""
+    rng = np.random.default_rng(7 + k)
+    n = 64
+    g = rng.normal(size=(n, k, 2))
+    x0 = rng.uniform(-0.9, 0.9, size=(n, 2))  # a strictly feasible point in the box
+    c = rng.normal(size=(n, k))
+    h = c + np.einsum("nka,na->nk", g, x0) + np.abs(rng.normal(size=(n, k))) * 0.3 + 0.01
+    a = rng.uniform(-1.5, 1.5, size=(n, 2))
+    inputs = tuple(v.astype(F32) for v in (a, c, g, h))
+    out = jax.tree.map(np.asarray, box_proj(*inputs))
+    assert np.all(out.in_box_feasible) and np.all(out.feasible)
+    assert np.all(np.abs(out.safe_action) <= 1.0)
+    moved = 0
+    for i in range(n):
+        a_c = np.clip(inputs[0][i], -1, 1)
+        ref = _slsqp_box(a_c, *(v[i] for v in inputs[1:]))
+        assert ref is not None
+        np.testing.assert_allclose(out.safe_action[i], ref, atol=2e-5)
+        np.testing.assert_allclose(
+            out.correction[i], np.linalg.norm(a_c - ref), atol=2e-5
+        )
+        moved += np.linalg.norm(a_c - ref) > 1e-4
+    assert 10 < moved < n  # both safe and corrected instances were drawn
+
+
+def test_box_projection_where_no_action_in_the_box_is_safe():
+    # A wall the action barely moves (|g| ~ 0.002, as at the ball's walls), with a
+    # small tangential component: no action in the box undoes the predicted 0.05.
+    g = np.array([[0.0002, 0.002]], F32)
+    c, h = np.array([0.05], F32), np.zeros(1, F32)
+    a = np.array([1.0, 0.5], F32)
+    info = jax.jit(project_into_box)(a, c, g, h)
+    assert not bool(info.in_box_feasible) and bool(info.feasible)
+    # Along the unbounded correction's direction -(0.1, 1)/|.| until x1 hits -1:
+    # t |d| = 1.5 / 0.995 ... so x0 = 1 - 0.15.
+    np.testing.assert_allclose(info.safe_action, [0.85, -1.0], atol=1e-5)
+    np.testing.assert_allclose(info.correction, np.hypot(0.15, 1.5), atol=1e-5)
+    # The paper's projection then clip reverses the thrust along x.
+    x, _ = project(a, c, g, h)
+    assert float(np.clip(x, -1, 1)[0]) == -1.0
+    assert float(info.max_violation) > 0
+
+
+def test_box_projection_safe_and_clipped_and_non_finite():
+    g = np.array([[1.0, 0.0]], F32)
+    h = np.zeros(1, F32)
+    a = np.array([0.3, -0.2], F32)
+    info = project_into_box(a, np.array([-1.0], F32), g, h)
+    np.testing.assert_array_equal(info.safe_action, a)
+    assert float(info.correction) == 0.0
+    # A safe action outside the box is clipped, and that is no correction.
+    info = project_into_box(np.array([-3.0, 2.0], F32), np.array([0.0], F32), g, h)
+    np.testing.assert_array_equal(info.safe_action, [-1.0, 1.0])
+    assert float(info.correction) == 0.0
+    bad = project_into_box(a, np.array([np.nan], F32), g, h)
+    np.testing.assert_array_equal(bad.safe_action, a)
+    assert not bool(bad.feasible) and not bool(bad.in_box_feasible)
+    with pytest.raises(ValueError, match="K \\+ 2A"):
+        project_into_box(np.zeros(4, F32), np.zeros(1, F32), np.zeros((1, 4), F32), h)

@@ -33,6 +33,7 @@ class FixedModel:
 
 
 FIXED = Shield(model=FixedModel(), params=None, threshold=H, action_size=2)
+CLIPPED = FIXED._replace(bounds="clip")  # the paper's projection, then the env's clip
 
 
 def test_names():
@@ -41,12 +42,12 @@ def test_names():
     assert base_algo("safe_hiro") == "hiro" and base_algo("td3") == "td3"
 
 
-def test_apply_matches_projection_then_clip():
+def test_clip_bounds_match_projection_then_clip():
     rng = np.random.default_rng(0)
     obs = jnp.asarray(rng.normal(size=(3, 5, 4)), jnp.float32)
     c = jnp.asarray(rng.uniform(-0.5, 0.5, size=(3, 5, 2)), jnp.float32)
     a = jnp.asarray(rng.uniform(-1, 1, size=(3, 5, 2)), jnp.float32)
-    executed, correction, m = jax.jit(FIXED.apply)(obs, c, a)
+    executed, correction, m = jax.jit(CLIPPED.apply)(obs, c, a)
     assert executed.shape == a.shape and correction.shape == (3, 5)
     for i in range(3):
         for j in range(5):
@@ -62,9 +63,30 @@ def test_apply_matches_projection_then_clip():
     # Where feasible and nothing was clipped, the linearised constraint holds.
     pred = np.asarray(c) + np.einsum("ka,ija->ijk", G, np.asarray(executed))
     ok = np.asarray(m["safety/infeasible"] == 0) & np.asarray(
-        m["safety/clip_violation"] == 0
+        m["safety/box_infeasible"] == 0
     )
     assert np.all(pred[ok] <= H + 1e-5)
+
+
+def test_box_bounds_match_the_box_projection():
+    rng = np.random.default_rng(1)
+    obs = jnp.zeros((4, 6, 4))
+    c = jnp.asarray(rng.uniform(-0.5, 1.5, size=(4, 6, 2)), jnp.float32)
+    a = jnp.asarray(rng.uniform(-1.3, 1.3, size=(4, 6, 2)), jnp.float32)
+    executed, correction, m = jax.jit(FIXED.apply)(obs, c, a)
+    assert np.all(np.abs(np.asarray(executed)) <= 1.0)
+    for i in range(4):
+        for j in range(6):
+            info = safety_layer.project_into_box(a[i, j], c[i, j], jnp.asarray(G), H)
+            np.testing.assert_allclose(executed[i, j], info.safe_action, atol=1e-6)
+            np.testing.assert_allclose(correction[i, j], info.correction, atol=1e-6)
+            assert float(m["safety/box_infeasible"][i, j]) == float(
+                ~info.in_box_feasible
+            )
+    box_inf = np.asarray(m["safety/box_infeasible"])
+    assert 0 < box_inf.mean() < 1  # both kinds were drawn
+    pred = np.asarray(c) + np.einsum("ka,ija->ijk", G, np.asarray(executed))
+    assert np.all(pred[box_inf == 0] <= H + 1e-5)
 
 
 def test_safe_action_unchanged_and_disabled_passes_through():
@@ -83,17 +105,27 @@ def test_safe_action_unchanged_and_disabled_passes_through():
         "safety/correction",
         "safety/intervened",
         "safety/infeasible",
-        "safety/clip_violation",
+        "safety/box_infeasible",
     }
 
 
-def test_clip_violation_is_counted():
+def test_box_finds_the_safe_action_that_clipping_misses():
     # Row 0 needs x0 + 0.5 x1 <= 0.2 - 1.5 = -1.3 from a = (0, 0): the projection
-    # lands at x0 = -1.04, x1 = -0.52, outside the box; clipping breaks row 0.
-    obs = jnp.zeros((1, 4))
-    executed, _, m = FIXED.apply(obs, jnp.asarray([[1.5, -3.0]]), jnp.zeros((1, 2)))
+    # lands at x0 = -1.04, x1 = -0.52, outside the box; clipping breaks row 0. In the
+    # box the nearest safe action is x0 = -1, x1 = -0.6.
+    obs, c, a = jnp.zeros((1, 4)), jnp.asarray([[1.5, -3.0]]), jnp.zeros((1, 2))
+    executed, _, m = CLIPPED.apply(obs, c, a)
     assert float(executed[0, 0]) == -1.0
-    assert float(m["safety/clip_violation"][0]) == 1.0
+    assert float(m["safety/box_infeasible"][0]) == 1.0
+    executed, correction, m = FIXED.apply(obs, c, a)
+    np.testing.assert_allclose(executed[0], [-1.0, -0.6], atol=1e-6)
+    np.testing.assert_allclose(correction[0], np.hypot(1.0, 0.6), atol=1e-6)
+    assert float(m["safety/box_infeasible"][0]) == 0.0
+
+
+def test_bad_bounds_is_a_clear_error():
+    with pytest.raises(ValueError, match="safety.bounds must be one of box, clip"):
+        validate(RunConfig(env="ball_run", algo="safe_td3", safety=SafetyConfig(bounds="wrap")))
 
 
 SAFE_BANDIT = RunConfig(
@@ -144,7 +176,7 @@ def test_real_cost_model_shield_on_ball_run(tmp_path):
     assert all(np.array_equal(a, b) for a, b in leaves)
     # Push every state toward +y (the wall at y = +2): near the wall the shield
     # must change the push, and every executed action keeps the model's prediction
-    # under the threshold where the projection was feasible and unclipped.
+    # under the threshold where some action in the box could.
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), 64))
     obs, c = state.obs, state.info["constraints"]
     c = c.at[:, 0].set(jnp.linspace(-0.3, 0.05, 64))
@@ -152,7 +184,7 @@ def test_real_cost_model_shield_on_ball_run(tmp_path):
     executed, correction, m = jax.jit(shield.apply)(obs, c, a)
     g, b = jax.vmap(lambda o: shield.model.apply(shield.params, o))(obs)
     pred = np.asarray(c + b + jnp.einsum("nka,na->nk", g, executed))
-    ok = np.asarray((m["safety/infeasible"] == 0) & (m["safety/clip_violation"] == 0))
+    ok = np.asarray((m["safety/infeasible"] == 0) & (m["safety/box_infeasible"] == 0))
     assert ok.mean() > 0.5
     assert np.all(pred[ok] <= 1e-5)
     assert float(jnp.max(correction)) > 0
