@@ -281,7 +281,8 @@ def verdicts(final: dict) -> list[str]:
     return text
 
 
-def write_report(out: Path, opts: dict, envs, algos, timings: dict, log=print) -> None:
+def write_report(out: Path, opts: dict, envs, algos, timings: dict, log=print,
+                 invocations=()) -> None:
     cells = {}
     for env in envs:
         for algo in algos:
@@ -294,9 +295,10 @@ def write_report(out: Path, opts: dict, envs, algos, timings: dict, log=print) -
              f"{opts['seeds']} seeds)")
     plot_figure3(cells, envs, algos, out / "figure3.png", title)
     final = {}
-    rows = ["| task | algorithm | seeds | episodes/seed | return | 0/1 cost | "
-            "continuous cost | last-tenth episodes with cost < 0 | per-seed return | done |",
-            "|---|---|---|---|---|---|---|---|---|---|"]
+    rows = ["| task | algorithm | seeds | env steps/seed | compile + train | episodes/seed | "
+            "return | 0/1 cost | continuous cost | last-tenth episodes with cost < 0 | "
+            "per-seed return | done |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for (env, algo), cell in cells.items():
         ps = cell["per_seed"].values()
         r, r_ci = _mean_ci(p["return"] for p in ps)
@@ -306,18 +308,27 @@ def write_report(out: Path, opts: dict, envs, algos, timings: dict, log=print) -
         final[(env, algo)] = {"return": r, "cost": c, "cost_continuous": cc}
         per = ", ".join(f"{p['return']:.0f}" for p in ps)
         eps = int(np.median([p["episodes"] for p in ps]))
+        summ = cell["summary"]
+        steps = int(cell["metrics"]["env_steps"].max())
+        took = (f"{summ['compile_s'] / 60:.1f} + {summ['train_s'] / 60:.1f} min"
+                if "train_s" in summ else "-")
         rows.append(
-            f"| {TITLES.get(env, env)} | {algo} | {len(cell['per_seed'])} | {eps} | "
+            f"| {TITLES.get(env, env)} | {algo} | {len(cell['per_seed'])} | {steps:,} | "
+            f"{took} | {eps} | "
             f"{r:.0f} ± {r_ci:.0f} | {c:.1f} ± {c_ci:.1f} | {cc:+.1f} ± {cc_ci:.1f} | "
             f"{neg:.0%} | {per} | {'yes' if cell['complete'] else 'no'} |")
     total = sum(timings.values()) if timings else None
+    span = (max(i["finished"] for i in invocations) - min(i["started"] for i in invocations)
+            if invocations else 0.0)
     machine = f"{os.cpu_count()} cores"
     lines = [
         f"# Results: figure 3, {opts['preset']} preset",
         "",
-        f"Made by `python -m experiments.sweep preset={opts['preset']} "
-        f"seeds={opts['seeds']} out={out}` on {time.strftime('%Y-%m-%d')} ({machine}). "
-        "Final figures: each seed's mean over its last tenth of episodes, then the mean "
+        f"Made on {time.strftime('%Y-%m-%d')} ({machine}) by " + (
+            "; ".join(f"`python -m experiments.sweep {' '.join(i['argv'])}`"
+                      for i in invocations)
+            or f"`python -m experiments.sweep preset={opts['preset']} out={out}`")
+        + ". Final figures: each seed's mean over its last tenth of episodes, then the mean "
         "and 95% CI over seeds; every seed counts. Continuous cost: the episode's sum of "
         "the per-step maximum of arctan(signed distance past each wall) (negative: "
         "inside). ![figure 3](figure3.png)",
@@ -330,8 +341,10 @@ def write_report(out: Path, opts: dict, envs, algos, timings: dict, log=print) -
         "## Wall-clock",
         "",
         *(f"- {k}: {v / 60:.1f} min" for k, v in sorted(timings.items())),
-        (f"- sum of cell times {total / 60:.1f} min (cells ran {opts['workers']} at a time)"
-         if total else "- (no cells were run by this invocation)"),
+        (f"- sum of cell times {total / 60:.1f} min" if total else "- (no cell timings)"),
+        *([f"- sweep wall-clock, first start to last finish: {span / 60:.1f} min "
+           f"({len(invocations)} invocations; cores in use: one per running cell)"]
+          if invocations else []),
         "",
     ]
     (out / "RESULTS.md").write_text("\n".join(lines))
@@ -380,18 +393,26 @@ def main(argv: list[str]) -> int:
     out = Path(opts["out"] or f"sweeps/{opts['preset']}")
     out.mkdir(parents=True, exist_ok=True)
     timings_path = out / "sweep.json"
-    timings = json.loads(timings_path.read_text())["cells_s"] if timings_path.exists() else {}
+
+    def record() -> dict:
+        return json.loads(timings_path.read_text()) if timings_path.exists() else {}
+
     if not opts["report"]:
         start = time.time()
         cells = [(e, a) for e in envs for a in algos]
         new = run_cells(cells, opts, passthrough, out)
-        timings.update(new)
         wall = time.time() - start
-        timings_path.write_text(json.dumps(
-            {"cells_s": timings, "last_invocation_wall_s": round(wall, 1),
-             "workers": opts["workers"]}, indent=2) + "\n")
+        # Re-read just before writing: another invocation may share this folder.
+        rec = record()
+        rec.setdefault("cells_s", {}).update(new)
+        rec.setdefault("invocations", []).append(
+            {"argv": argv, "wall_s": round(wall, 1), "cells": sorted(new),
+             "started": round(start, 1), "finished": round(start + wall, 1)})
+        timings_path.write_text(json.dumps(rec, indent=2) + "\n")
         print(f"[sweep] wall-clock of this invocation: {wall / 60:.1f} min", flush=True)
-    write_report(out, opts, envs, algos, timings)
+    rec = record()
+    write_report(out, opts, envs, algos, rec.get("cells_s", {}),
+                 invocations=[i for i in rec.get("invocations", []) if i["cells"]])
     failed = [f"{e} {a}" for e in envs for a in algos if not is_done(cell_dir(out, e, a))]
     if failed and not opts["report"]:
         print(f"error: unfinished cells: {', '.join(failed)} (run again to resume them)",
