@@ -18,6 +18,7 @@ from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
+import jax.extend.core as jax_core
 import jax.numpy as jnp
 
 
@@ -101,12 +102,22 @@ def make_loop(
     """
 
     def step(states, t: jax.Array):
-        shapes = jax.eval_shape(real_step, states, t)[1]
+        # The no-op branch needs the metrics' shapes. Tracing real_step once to a jaxpr
+        # and replaying that jaxpr in the taken branch costs one Python trace instead
+        # of two (eval_shape + cond each traced the whole step: ~half of a chunk's
+        # trace-and-lower time for HIRO, which a persistent-cache hit still pays).
+        closed, out_shapes = jax.make_jaxpr(real_step, return_shape=True)(states, t)
+        out_tree = jax.tree.structure(out_shapes)
+        replay = jax_core.jaxpr_as_fun(closed)
+
+        def run(states, t):
+            return jax.tree.unflatten(out_tree, replay(*jax.tree.leaves((states, t))))
 
         def skip(states, t):
-            return states, jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+            zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), out_shapes[1])
+            return states, zeros
 
-        return jax.lax.cond(t < total_iterations, real_step, skip, states, t)
+        return jax.lax.cond(t < total_iterations, run, skip, states, t)
 
     def chunk(states, t0: jax.Array):
         ts = t0 + jnp.arange(cfg.chunk_iterations, dtype=jnp.int32)
