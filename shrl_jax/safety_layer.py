@@ -475,11 +475,11 @@ def project_into_box(
        and :func:`project_with_info` solves the QP exactly (``K + 2A`` must be at
        most ``MAX_CONSTRAINTS``; 6 for the tasks here, K = 2 and A = 2).
     3. Else (no action in the box satisfies the linearisation: the agent cannot
-       undo its approach in one step), the furthest point of the unbounded
-       projection's path ``a_c + t (p - a_c)``, ``t in [0, 1]``, that stays in the
-       box: as much of the correction as can be executed, in its direction, so the
-       axes the constraints act on saturate (full braking) while the others move
-       only in proportion to their share of ``g``.
+       undo its approach in one step), ``clip(a_c + t (p - a_c))`` on the unbounded
+       projection p's path, with ``t <= 1`` the step at which the coordinate carrying
+       most of the correction reaches its bound: that axis saturates (full braking)
+       while the others move only in proportion to their share of ``g`` (clipping p
+       itself, t = 1, would saturate them too, whatever the sign of a small share).
 
     Pure jax.numpy, static shapes, ``jit``/``vmap``-able; a safe action is returned
     bit-for-bit.
@@ -505,12 +505,16 @@ def project_into_box(
     )
     boxed = project_with_info(a_c, c_box, g_box, h_box)
     free = project_with_info(a_c, c, g, h)
-    # Largest t in [0, 1] with a_c + t d inside the box (a_c is inside).
+    # Along d until the coordinate that carries most of it reaches its bound, then
+    # clipped. (Stopping at the first coordinate to reach a bound would stop at once
+    # whenever a minor coordinate already sits at its bound, as saturated tanh
+    # policies' often do, and the shield would then do nothing.)
     d = free.safe_action - a_c
-    room = jnp.where(d > 0, high - a_c, jnp.where(d < 0, a_c - low, jnp.inf))
-    ratio = jnp.where(d != 0, room / jnp.where(d != 0, jnp.abs(d), 1.0), jnp.inf)
-    t = jnp.clip(jnp.min(ratio), 0.0, 1.0)
-    along = jnp.clip(a_c + t * d, low, high)
+    main = jnp.argmax(jnp.abs(d))
+    d_main = d[main]
+    room = jnp.where(d_main > 0, high - a_c[main], a_c[main] - low)
+    t = jnp.where(d_main != 0, room / jnp.where(d_main != 0, jnp.abs(d_main), 1.0), 0.0)
+    along = jnp.clip(a_c + jnp.clip(t, 0.0, 1.0) * d, low, high)
     in_box = boxed.feasible
     x = jnp.where(in_box, jnp.clip(boxed.safe_action, low, high), along)
     # Non-finite c, g or h: nothing to project against; pass a_c through, flag it.

@@ -499,6 +499,11 @@ def test_box_projection_where_no_action_in_the_box_is_safe():
     x, _ = project(a, c, g, h)
     assert float(np.clip(x, -1, 1)[0]) == -1.0
     assert float(info.max_violation) > 0
+    # A minor coordinate already at its bound (saturated policies) does not stop the
+    # correction: x0 stays at 1, x1 still goes to full braking.
+    for a0 in (1.0, 0.99):
+        info = jax.jit(project_into_box)(np.array([a0, 1.0], F32), c, -g * [1, -1], h)
+        np.testing.assert_allclose(info.safe_action, [1.0, -1.0], atol=1e-6)
 
 
 def test_box_projection_safe_and_clipped_and_non_finite():
