@@ -97,6 +97,19 @@ SQRT_EPS = 1e-10
 """Inside the sqrt of the intrinsic reward (its gradient at 0 stays finite)."""
 
 
+def _level_defaults(batch_size: int) -> TD3Config:
+    """One HIRO level's TD3: the paper's actor lr, HIRO's Huber critic loss, noise and
+    buffer (the levels differ only in batch size)."""
+    return TD3Config(
+        hidden=(64, 64),
+        actor_lr=1e-4,
+        batch_size=batch_size,
+        buffer_size=200_000,
+        expl_noise=0.2,
+        critic_loss="huber",
+    )
+
+
 @dataclasses.dataclass(frozen=True)
 class HIROConfig:
     """HIRO's hyperparameters (two TD3 levels; paper sec. 5: lr, noise, tau, gamma)."""
@@ -119,27 +132,9 @@ class HIROConfig:
     """Std of the Gaussian candidates, in units of goal_range."""
     low_sees_xy: bool = True
     """Whether the low level observes the absolute xy (obs[0:2]); see the module doc."""
-    low: TD3Config = dataclasses.field(
-        default_factory=lambda: TD3Config(
-            hidden=(64, 64),
-            actor_lr=1e-4,
-            batch_size=128,
-            buffer_size=200_000,
-            expl_noise=0.2,
-            critic_loss="huber",
-        )
-    )
+    low: TD3Config = dataclasses.field(default_factory=lambda: _level_defaults(128))
     """Low-level TD3 (acts in the env; random actions for its warmup_steps)."""
-    high: TD3Config = dataclasses.field(
-        default_factory=lambda: TD3Config(
-            hidden=(64, 64),
-            actor_lr=1e-4,
-            batch_size=100,
-            buffer_size=200_000,
-            expl_noise=0.2,
-            critic_loss="huber",
-        )
-    )
+    high: TD3Config = dataclasses.field(default_factory=lambda: _level_defaults(100))
     """High-level TD3 (action: the goal); updates_per_step counts per c steps."""
 
 
@@ -154,8 +149,11 @@ def validate(cfg: RunConfig) -> None:
         raise ValueError(
             f"hiro.relabel_candidates must be at least 2, got {h.relabel_candidates}"
         )
-    if h.eta < 0 or h.relabel_std < 0:
-        raise ValueError("hiro.eta and hiro.relabel_std must be non-negative")
+    for name in ("eta", "relabel_std"):
+        if getattr(h, name) < 0:
+            raise ValueError(
+                f"hiro.{name} must be non-negative, got {getattr(h, name)}"
+            )
     for level in ("low", "high"):
         t = getattr(h, level)
         for name in ("batch_size", "buffer_size", "policy_delay", "updates_per_step"):
