@@ -146,6 +146,8 @@ def load_cell(path: Path) -> dict | None:
     if not (path / "metrics.csv").exists():
         return None
     m = read_metrics(path / "metrics.csv")
+    if len(m["seed"]) == 0:  # started, no episode finished yet
+        return None
     seeds = np.unique(m["seed"]).astype(int)
     per_seed = {}
     for s in seeds:

@@ -52,6 +52,17 @@ def test_tiny_sweep_runs_every_cell_and_resumes(tmp_path):
     assert res.returncode == 0, res.stderr
     assert "start" not in res.stdout
     assert (out / "probe_bandit__td3" / "summary.json").stat().st_mtime == mtime
+    record = json.loads((out / "sweep.json").read_text())
+    assert set(record["cells_s"]) == {"probe_bandit__td3", "probe_constant__td3"}
+    assert [len(i["cells"]) for i in record["invocations"]] == [2, 0]
+
+
+def test_a_started_cell_without_episodes_is_not_reported(tmp_path):
+    (tmp_path / "metrics.csv").write_text(
+        "seed,env,env_steps,episode_return,episode_cost,episode_cost_continuous,"
+        "episode_length,wall_time_s\n"
+    )
+    assert sweep.load_cell(tmp_path) is None
 
 
 def test_bad_input_is_one_line():
