@@ -118,6 +118,25 @@ def _repeat(model, steps: int, counter: dict) -> dict:
     }
 
 
+def _warm_then_repeat(
+    model, warmup_steps: int, steps: int, repeats: int, updates_per_call: int
+) -> tuple[float, list[dict]]:
+    """(untimed warm-up seconds, `repeats` timed runs of `steps` env steps), each run
+    with its update time split out per update and the rest per env step."""
+    counter = {"s": 0.0, "calls": 0}
+    _timed_train(model, counter)
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=warmup_steps, progress_bar=False)
+    warmup_s = time.perf_counter() - t0
+    runs = [_repeat(model, steps, counter) for _ in range(repeats)]
+    for r in runs:
+        r["ms_per_update"] = (
+            1e3 * r["update_s"] / max(1, r["updates"] * updates_per_call)
+        )
+        r["ms_rest_per_step"] = 1e3 * (r["wall_s"] - r["update_s"]) / r["env_steps"]
+    return warmup_s, runs
+
+
 def measure_td3(env_id: str, steps: int, repeats: int, seed: int = 0) -> dict:
     """SB3 TD3 learning on `env_id`: `repeats` timed runs of `steps` env steps each."""
     import numpy as np
@@ -150,19 +169,11 @@ def measure_td3(env_id: str, steps: int, repeats: int, seed: int = 0) -> dict:
         device="cpu",
         verbose=0,
     )
-    counter = {"s": 0.0, "calls": 0}
-    _timed_train(model, counter)
     # WARM-UP: learning_starts uniform random steps (SB3 then does its first update).
-    t0 = time.perf_counter()
-    model.learn(total_timesteps=ours.warmup_steps, progress_bar=False)
-    warmup_s = time.perf_counter() - t0
-    runs = [_repeat(model, steps, counter) for _ in range(repeats)]
-    for r in runs:
-        # TD3 runs one gradient step per train() call (gradient_steps = 1).
-        r["ms_per_update"] = (
-            1e3 * r["update_s"] / max(1, r["updates"] * ours.updates_per_step)
-        )
-        r["ms_rest_per_step"] = 1e3 * (r["wall_s"] - r["update_s"]) / r["env_steps"]
+    # Each train() call runs gradient_steps = updates_per_step updates.
+    warmup_s, runs = _warm_then_repeat(
+        model, ours.warmup_steps, steps, repeats, ours.updates_per_step
+    )
     return {
         "peer": "td3",
         "env_id": env_id,
@@ -208,16 +219,8 @@ def measure_trpo(env_id: str, rollouts: int, repeats: int, seed: int = 0) -> dic
         device="cpu",
         verbose=0,
     )
-    counter = {"s": 0.0, "calls": 0}
-    _timed_train(model, counter)
     # WARM-UP: the first rollout and update (torch's first-call costs) are not timed.
-    t0 = time.perf_counter()
-    model.learn(total_timesteps=n_steps, progress_bar=False)
-    warmup_s = time.perf_counter() - t0
-    runs = [_repeat(model, rollouts * n_steps, counter) for _ in range(repeats)]
-    for r in runs:
-        r["ms_per_update"] = 1e3 * r["update_s"] / max(1, r["updates"])
-        r["ms_rest_per_step"] = 1e3 * (r["wall_s"] - r["update_s"]) / r["env_steps"]
+    warmup_s, runs = _warm_then_repeat(model, n_steps, rollouts * n_steps, repeats, 1)
     return {
         "peer": "trpo",
         "env_id": env_id,
