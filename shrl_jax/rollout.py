@@ -67,6 +67,16 @@ def episode_metrics(nxt) -> dict:
     }
 
 
+ENV_STEP_METRICS = ("train/reward", "train/invalid_action", "train/physics_diverged")
+"""The per-step metrics of `step_metrics` that describe the env step itself."""
+
+
+def is_env_step_metric(key: str) -> bool:
+    """True for the metrics `step_metrics` computes from every env step (episode,
+    reward, env health, the shield's): never update-time, even where zero by chance."""
+    return key in ENV_STEP_METRICS or key.startswith(("episode/", "safety/"))
+
+
 def step_metrics(nxt, safety_metrics: dict, *algo_metrics: dict) -> dict:
     """The metrics every algorithm's step reports, each [seed, ...]: the episode metrics
     (`episode_metrics`), the mean reward, the env's health, the shield's per-action
@@ -78,9 +88,9 @@ def step_metrics(nxt, safety_metrics: dict, *algo_metrics: dict) -> dict:
     """
     metrics = {
         **episode_metrics(nxt),
-        "train/reward": jnp.mean(nxt.reward, axis=1),
-        "train/invalid_action": jnp.mean(nxt.metrics["invalid_action"], axis=1),
-        "train/physics_diverged": jnp.mean(nxt.metrics["physics_diverged"], axis=1),
+        ENV_STEP_METRICS[0]: jnp.mean(nxt.reward, axis=1),
+        ENV_STEP_METRICS[1]: jnp.mean(nxt.metrics["invalid_action"], axis=1),
+        ENV_STEP_METRICS[2]: jnp.mean(nxt.metrics["physics_diverged"], axis=1),
         **{k: jnp.mean(v, axis=1) for k, v in safety_metrics.items()},
     }
     for extra in algo_metrics:

@@ -36,7 +36,7 @@ import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from shrl_jax import configs
+from shrl_jax import configs, rollout
 from shrl_jax.trainer import RunConfig, make_env, make_train, seed_keys
 from shrl_jax.watchdog import Watchdog
 
@@ -182,7 +182,10 @@ def diagnostic_rows(
     steps, HIRO's high level between decisions) and must not be diluted by them: a
     `loss/*` metric is averaged over its non-zero steps; where the algorithm reports
     `train/updates` (1 on steps with an update), a metric that is zero on every step
-    without one is averaged over the update steps.
+    without one is averaged over the update steps, unless it is one of the env-step
+    metrics (`rollout.is_env_step_metric`: reward, env health, the shield's), which
+    can be zero between updates by chance (safe-TRPO's `safety/box_infeasible` was
+    inflated that way).
     """
     rows = []
     n_seeds = np.asarray(metrics[keys[0]]).shape[0] if keys else 0
@@ -197,7 +200,8 @@ def diagnostic_rows(
             v = per_step[k]
             if k.startswith("loss/"):
                 v = v[v != 0]
-            elif updates is not None and k != "train/updates":
+            elif (updates is not None and k != "train/updates"
+                  and not rollout.is_env_step_metric(k)):
                 idle = updates == 0
                 if idle.any() and (~idle).any() and not np.any(v[idle]):
                     v = v[~idle]

@@ -18,6 +18,7 @@ def test_update_metrics_are_averaged_over_update_steps_only():
         "train/reward": np.array([[1.0, 2.0, 3.0, 4.0], [0.0, 0.0, 0.0, 8.0]]),
         "loss/critic": np.array([[0.0, 0.0, 2.0, 4.0], [0.0, 1.0, 0.0, 0.0]]),
         "safety/intervened": np.ones((2, 4, 2)) * np.array([0.0, 1.0])[None, None],
+        "safety/box_infeasible": np.repeat(updates[:, :, None], 2, axis=2),
     }
     keys = diagnostic_keys(metrics)
     assert keys == sorted(k for k in metrics if k != "episode/done")
@@ -26,8 +27,10 @@ def test_update_metrics_are_averaged_over_update_steps_only():
     assert got[0]["seed"] == 3 and got[1]["seed"] == 4 and got[0]["env_steps"] == 8
     assert float(got[0]["train/kl"]) == 0.004 and float(got[1]["train/kl"]) == 0.008
     assert float(got[0]["train/reward"]) == 2.5  # a per-step metric: plain mean
-    # Zero on idle steps and 8 on the update step: averaged over update steps only.
-    assert float(got[1]["train/reward"]) == 8.0
+    # An env-step metric that happens to be zero between updates is still a plain
+    # mean (it is not update-time): 8 / 4.
+    assert float(got[1]["train/reward"]) == 2.0
+    assert float(got[1]["safety/box_infeasible"]) == 0.25
     assert float(got[0]["loss/critic"]) == 3.0 and float(got[1]["loss/critic"]) == 1.0
     assert float(got[0]["safety/intervened"]) == 0.5  # mean over envs, then steps
     assert float(got[0]["train/updates"]) == 0.25
