@@ -362,12 +362,12 @@ def test_safe_hiro_executes_the_projection_and_stores_the_raw_action(run):
     # c(s) of the state acted in: the echo of the previous executed action (0 at reset).
     c = np.stack([log["obs"][:, 3], -log["obs"][:, 3]], axis=-1)
     g, _ = shield.model.apply(shield.params, jnp.asarray(log["obs"]))
-    info = jax.vmap(safety_layer.project_with_info)(
+    info = jax.vmap(safety_layer.project_into_box)(
         jnp.asarray(raw), jnp.asarray(c), g, jnp.zeros_like(jnp.asarray(c))
     )
-    np.testing.assert_allclose(
-        executed, np.clip(info.safe_action, -1, 1), rtol=1e-5, atol=1e-6
-    )
+    # (atol: the compiled trainer and this eager call round the QP differently)
+    np.testing.assert_allclose(executed, info.safe_action, rtol=1e-5, atol=1e-5)
+    assert np.all(np.abs(raw) <= 1.0)  # the low level acts inside the box
     corr = np.linalg.norm(raw - executed, axis=-1)
     np.testing.assert_allclose(metrics["safety/correction"][0], corr, atol=1e-5)
     intervened = corr > 1e-6
@@ -375,11 +375,10 @@ def test_safe_hiro_executes_the_projection_and_stores_the_raw_action(run):
     # The raw action differs from the executed one where the layer intervened: the
     # low buffer holds the raw one.
     assert np.all(np.linalg.norm(raw - executed, axis=-1)[intervened] > 0)
-    # Where the linearised constraints are feasible and the projection lies in the
-    # box, the executed action satisfies every one of them.
+    # Where some action in the box satisfies the linearised constraints, the executed
+    # action satisfies every one of them.
     pred = c + np.einsum("nka,na->nk", np.asarray(g), executed)
-    in_box = np.all(np.abs(np.asarray(info.safe_action)) <= 1.0, axis=-1)
-    ok = np.asarray(info.feasible) & in_box
+    ok = np.asarray(info.in_box_feasible)
     assert ok.sum() >= CFG.steps // 2
     assert np.all(pred[ok] <= 1e-5), pred[ok].max()
 
