@@ -57,13 +57,15 @@ def _random_feasible(rng, n, k, a_dim):
     return tuple(v.astype(F32) for v in (action, c, g, h))
 
 
-def _slsqp(a, c, g, h):
-    """Reference projection in float64 by SLSQP (a different algorithm)."""
+def _slsqp(a, c, g, h, box=None):
+    """Reference projection in float64 by SLSQP (a different algorithm); within
+    [-box, box]^A when box is given."""
     a, c, g, h = (np.asarray(v, np.float64) for v in (a, c, g, h))
     res = minimize(
         lambda x: 0.5 * np.sum((x - a) ** 2),
-        a,
+        a if box is None else np.clip(a, -box, box),
         jac=lambda x: x - a,
+        bounds=None if box is None else [(-box, box)] * a.shape[0],
         constraints=[
             {"type": "ineq", "fun": lambda x: h - c - g @ x, "jac": lambda x: -g}
         ],
@@ -433,24 +435,6 @@ def test_gradients_are_finite_and_correct():
 
 
 # ------------------------------------------------------------- the box (shield)
-def _slsqp_box(a, c, g, h):
-    """SLSQP projection of a onto {c + g x <= h} within [-1, 1]^A, or None if infeasible."""
-    a, c, g, h = (np.asarray(v, np.float64) for v in (a, c, g, h))
-    res = minimize(
-        lambda x: 0.5 * np.sum((x - a) ** 2),
-        np.clip(a, -1, 1),
-        jac=lambda x: x - a,
-        bounds=[(-1.0, 1.0)] * a.shape[0],
-        constraints=[
-            {"type": "ineq", "fun": lambda x: h - c - g @ x, "jac": lambda x: -g}
-        ],
-        method="SLSQP",
-        options={"ftol": 1e-12, "maxiter": 500},
-    )
-    ok = res.success and np.all(c + g @ res.x - h <= 1e-7)
-    return res.x if ok else None
-
-
 @pytest.fixture(scope="module")
 def box_proj():
     return jax.jit(jax.vmap(project_into_box))
@@ -473,8 +457,9 @@ def test_box_projection_matches_bounded_qp(box_proj, k):
     moved = 0
     for i in range(n):
         a_c = np.clip(inputs[0][i], -1, 1)
-        ref = _slsqp_box(a_c, *(v[i] for v in inputs[1:]))
-        assert ref is not None
+        c_i, g_i, h_i = (v[i].astype(np.float64) for v in inputs[1:])
+        ref = _slsqp(a_c, c_i, g_i, h_i, box=1.0)
+        assert np.all(c_i + g_i @ ref - h_i <= 1e-7)
         np.testing.assert_allclose(out.safe_action[i], ref, atol=2e-5)
         np.testing.assert_allclose(
             out.correction[i], np.linalg.norm(a_c - ref), atol=2e-5
