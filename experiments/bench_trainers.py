@@ -410,6 +410,28 @@ def peer_rate(p: dict) -> tuple[float | None, bool, dict]:
     )
 
 
+PEER_LABEL = {"td3": "SB3 TD3", "trpo": "sb3-contrib TRPO"}
+PEER_ENV_ID = {"ball_run": "SafetyBallRun-v0", "car_run": "SafetyCarRun-v0"}
+
+
+def peer_of(peers: list[dict], algo: str, env: str) -> dict | None:
+    """The clean peer measurement an algorithm of ours is compared with on `env`:
+    {"label", "rate", "flagged", **peer_rate's extras}, or None if there is none."""
+    name = PEER_OF.get(_base(algo))
+    p = next(
+        (
+            q
+            for q in peers
+            if "error" not in q and q["peer"] == name and q["env_id"] == PEER_ENV_ID.get(env)
+        ),
+        None,
+    )
+    if p is None:
+        return None
+    rate, flagged, extra = peer_rate(p)
+    return {"peer": name, "label": PEER_LABEL[name], "rate": rate, "flagged": flagged, **extra}
+
+
 def time_split(r: dict, peak: float, upd: float) -> dict:
     """Microseconds per seed-step: all of it, acting + env + replay (the warm-up
     chunks' rate), the updates (the rest), and what the updates' FLOPs would take at
@@ -425,6 +447,15 @@ def time_split(r: dict, peak: float, upd: float) -> dict:
         "ideal_peak": 1e6 * flops / peak,
         "ideal_update_shape": 1e6 * flops / upd,
     }
+
+
+def _peer_cells(p: dict) -> str:
+    """One peer's cells, the same in both peer tables: name, env steps/s, ms per
+    update, ms of the rest per env step."""
+    return (
+        f"{p['label']} | {_fmt_rate(p['rate'], p['flagged'])} | {p['ms_update']:.2f} | "
+        f"{p['ms_rest']:.2f}"
+    )
 
 
 def where_time_goes(rows: list[dict], peak: float, upd: float) -> list[str]:
@@ -513,9 +544,9 @@ def render(res: dict, machine: str) -> str:
         "#### Ours, ball_run, vs the number of seeds",
         "",
         "| algo | seeds | envs/seed | env steps/s | per seed | us per seed-step | "
-        "vs 1 seed | update share | compile s | XLA MiB/seed | peak RSS MiB | "
+        "vs 1 seed | vs peer | update share | compile s | XLA MiB/seed | peak RSS MiB | "
         "MFLOP/seed-step | % of matmul peak | clean |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in sorted(
         one_dev,
@@ -533,6 +564,12 @@ def render(res: dict, machine: str) -> str:
             else "n/a"
         )
         fl = r["learn"]["flagged"]
+        peer = peer_of(res["peers"], r["algo"], "ball_run")
+        vs_peer = (
+            f"{r['env_steps_per_s'] / peer['rate']:.1f}x"
+            if peer and peer["rate"]
+            else "n/a"
+        )
         frac = (
             f"{100 * flop_fraction(r['flops_per_step'], r['trainer_steps_per_s'], peak):.0f}"
             if peak
@@ -546,7 +583,7 @@ def render(res: dict, machine: str) -> str:
             f"| {r['algo']} | {r['seeds']} | {r['num_envs']} | "
             f"{_fmt_rate(r['env_steps_per_s'], fl)} | "
             f"{_fmt_rate(r['env_steps_per_s_per_seed'], fl)} | {r['us_per_seed_step']:,.0f} | "
-            f"{vs1} | {share} | {comp} | {r['xla_bytes_per_seed'] / 2**20:.1f} | "
+            f"{vs1} | {vs_peer} | {share} | {comp} | {r['xla_bytes_per_seed'] / 2**20:.1f} | "
             f"{r['peak_rss_bytes'] / 2**20:,.0f} | {r['flops_per_step'] / r['seeds'] / 1e6:.1f} | "
             f"{frac} | {r['learn']['n_clean']}/{r['learn']['n']} |"
         )
@@ -565,7 +602,9 @@ def render(res: dict, machine: str) -> str:
         "tracing + lowering + XLA for the chunk program, `(cached)` where the persistent "
         "cache served XLA's part. XLA MiB/seed: the chunk program's argument, output and "
         "temporary buffers (replay buffer and rollout included) over the seeds; peak RSS: "
-        "the whole process, compiler included.",
+        "the whole process, compiler included. vs peer: our env steps/s over the "
+        "peer's (SB3 TD3 for the TD3 and HIRO families, sb3-contrib TRPO for TRPO's) on "
+        "BallRun, one peer process against this many seeds trained together.",
         "",
     ]
 
@@ -590,32 +629,21 @@ def render(res: dict, machine: str) -> str:
             "peer ms/update | peer ms rest/step | speed-up | target | clean (peer) |",
             "|---|---|---|---|---|---|---|---|---|---|",
         ]
-        for env in ("ball_run", "car_run"):
-            env_id = {"ball_run": "SafetyBallRun-v0", "car_run": "SafetyCarRun-v0"}[env]
+        for env in PEER_ENV_ID:
             for algo in res["algos"]:
-                peer_name = PEER_OF.get(_base(algo))
                 mine = _find(one_dev, algo=algo, env=env, seeds=COMPARE_SEEDS)
-                p = next(
-                    (
-                        q
-                        for q in peers
-                        if q["peer"] == peer_name and q["env_id"] == env_id
-                    ),
-                    None,
-                )
-                if not (peer_name and mine and p):
+                p = peer_of(peers, algo, env)
+                if not (mine and p and p["rate"]):
                     continue
-                rate, flagged, extra = peer_rate(p)
-                speed = mine["env_steps_per_s"] / rate if rate else None
-                target = TARGET[peer_name]
-                verdict = "met" if speed and speed >= target else "missed"
-                label = {"td3": "SB3 TD3", "trpo": "sb3-contrib TRPO"}[peer_name]
+                speed = mine["env_steps_per_s"] / p["rate"]
+                target = TARGET[p["peer"]]
+                verdict = "met" if speed >= target else "missed"
                 lines.append(
                     f"| {env} | {algo} | "
                     f"{_fmt_rate(mine['env_steps_per_s'], mine['learn']['flagged'])} | "
-                    f"{label} | {_fmt_rate(rate, flagged)} | {extra['ms_update']:.2f} | "
-                    f"{extra['ms_rest']:.2f} | {speed:.1f}x | >= {target:.0f}x: {verdict} | "
-                    f"{extra['n_clean']}/{extra['n']} |"
+                    + _peer_cells(p)
+                    + f" | {speed:.1f}x | >= {target:.0f}x: {verdict} | "
+                    f"{p['n_clean']}/{p['n']} |"
                 )
         for p in res["peers"]:
             if "error" in p:
@@ -626,17 +654,13 @@ def render(res: dict, machine: str) -> str:
             "",
             "Every peer measurement of the run:",
             "",
-            "| peer | task | env steps/s | ms per update | ms rest per step | clean |",
+            "| task | peer | env steps/s | ms per update | ms rest per step | clean |",
             "|---|---|---|---|---|---|",
         ]
-        for p in peers:
-            rate, flagged, extra = peer_rate(p)
-            label = {"td3": "SB3 TD3", "trpo": "sb3-contrib TRPO"}[p["peer"]]
-            lines.append(
-                f"| {label} | {p['env_id']} | {_fmt_rate(rate, flagged)} | "
-                f"{extra['ms_update']:.2f} | {extra['ms_rest']:.2f} | "
-                f"{extra['n_clean']}/{extra['n']} |"
-            )
+        for q in peers:
+            env = next(e for e, i in PEER_ENV_ID.items() if i == q["env_id"])
+            p = peer_of(peers, q["peer"], env)
+            lines.append(f"| {q['env_id']} | {_peer_cells(p)} | {p['n_clean']}/{p['n']} |")
         v = res.get("peer_versions") or {}
         lines += [
             "",

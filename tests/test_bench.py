@@ -209,8 +209,13 @@ def test_render_tables_and_verdicts():
     # td3 at 16 seeds: 1.5 MFLOP per seed-step x 16 seeds x 2,000 trainer steps/s
     # = 48 GFLOP/s, 48% of the 100 GFLOP/s peak.
     row = next(ln for ln in text.splitlines() if ln.startswith("| td3 | 16 | 1 |"))
-    assert row.split("|")[13].strip() == "48"
+    assert row.split("|")[14].strip() == "48"
     assert row.split("|")[7].strip() == "0.05"  # 1/32,000 s vs 1/1,500 s per seed-step
+    # vs peer at every seed count: 32,000 / 250 at 16 seeds, 1,500 / 250 at 1 seed.
+    assert row.split("|")[8].strip() == "128.0x"
+    row1 = next(ln for ln in text.splitlines() if ln.startswith("| td3 | 1 | 1 |"))
+    assert row1.split("|")[8].strip() == "6.0x"
+    assert "| SafetyBallRun-v0 | SB3 TD3 | 250 | 2.80 | 0.70 | 3/3 |" in text
     assert "0.90x" in text  # 2 devices vs 1: 28,800 / 32,000 env steps/s
     assert "400 us per seed-update at 1 seed (70 GFLOP/s, 70% of the peak" in text
     assert "1 of 4 measurements of ours" in text
