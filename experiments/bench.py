@@ -216,20 +216,24 @@ def _run_pinned(args: list[str], core: int | None = None, timeout: float = 1800)
 
 
 def bench_safety(quick: bool) -> str:
-    """Projected actions per second of the safety layer (one pinned core), K = 1, 2, 4."""
+    """Projected actions per second of the safety layer (one pinned core): onto the
+    half-spaces at K = 1, 2, 4, and within the action box at K = 2 (the shield's default)."""
     rows = []
-    for k in (1, 2, 4):
-        r = _run_pinned(["_safety", str(k), "5" if quick else "20"])
-        rows.append(f"| {k} | {r['batch']} | {r['actions_per_s']:,.0f} | "
+    for k, box in ((1, False), (2, False), (4, False), (2, True)):
+        r = _run_pinned(["_safety", str(k), "5" if quick else "20", "box" if box else "free"])
+        kind = "within the box [-1, 1]^2 (shield default)" if box else "onto the half-spaces"
+        rows.append(f"| {kind} | {k} | {r['batch']} | {r['actions_per_s']:,.0f} | "
                     f"{1e3 * r['median_s']:.2f} | {r['compile_s']:.1f} |")
         print(rows[-1], flush=True)
     cmd = "python -m experiments.bench safety" + (" --quick" if quick else "")
     return (
-        f"### Safety-layer projection\n\nCommand: `{cmd}` (`jit(vmap(project))`, A = 2, "
-        f"exact active-set enumeration; one core; median of repeats)\n\n"
+        f"### Safety-layer projection\n\nCommand: `{cmd}` (`jit(vmap(project))` and "
+        "`jit(vmap(project_into_box))`, A = 2, exact active-set enumeration; one core; "
+        "median of repeats)\n\n"
         f"Machine: {machine_stamp()}\n\n"
-        "| K constraints | batch | projected actions/s | ms per batch | compile s |\n"
-        "|---|---|---|---|---|\n" + "\n".join(rows) + "\n"
+        "| projection | K constraints | batch | projected actions/s | ms per batch | "
+        "compile s |\n"
+        "|---|---|---|---|---|---|\n" + "\n".join(rows) + "\n"
     )
 
 
@@ -249,7 +253,8 @@ def main(argv: list[str]) -> int:
     if argv[:1] == ["_safety"]:
         from experiments.bench_safety import benchmark_projection
 
-        print(json.dumps(benchmark_projection(batch=4096, K=int(argv[1]), repeats=int(argv[2]))))
+        box = argv[3:4] == ["box"]
+        print(json.dumps(benchmark_projection(4096, K=int(argv[1]), repeats=int(argv[2]), box=box)))
         return 0
     if argv[:1] == ["_worker"]:
         task, batch, steps, repeats = argv[1], int(argv[2]), int(argv[3]), int(argv[4])

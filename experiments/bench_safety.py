@@ -1,4 +1,6 @@
-"""Throughput of the safety-layer projection (shrl_jax.safety_layer.project_batch).
+"""Throughput of the safety-layer projection: the paper's (onto the half-spaces,
+`shrl_jax.safety_layer.project_batch`) and the shield's default, within the action box
+(`project_into_box`, vmapped).
 
 Run: ``.venv/bin/python -m experiments.bench_safety`` (prints one JSON line per K).
 """
@@ -12,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from shrl_jax.safety_layer import project_batch
+from shrl_jax.safety_layer import project_batch, project_into_box
 
 
 def _random_instances(key: jax.Array, batch: int, k: int, a_dim: int):
@@ -29,9 +31,15 @@ def _random_instances(key: jax.Array, batch: int, k: int, a_dim: int):
 
 
 def benchmark_projection(
-    batch: int = 4096, K: int = 2, A: int = 2, repeats: int = 20, seed: int = 0
+    batch: int = 4096,
+    K: int = 2,
+    A: int = 2,
+    repeats: int = 20,
+    seed: int = 0,
+    box: bool = False,
 ) -> dict:
-    """Projected actions per second of ``jax.jit(project_batch)`` on this machine.
+    """Projected actions per second of ``jax.jit(project_batch)`` on this machine
+    (``box``: of ``jax.jit(jax.vmap(project_into_box))``, bounds [-1, 1]).
 
     Args:
       batch: actions projected per call.
@@ -39,15 +47,16 @@ def benchmark_projection(
       A: action dimension.
       repeats: timed calls after compilation; the median is reported.
       seed: PRNG seed of the random instances.
+      box: time the projection within the action box instead.
 
     Returns:
       dict with ``actions_per_s`` (batch / median call time), ``median_s``,
       ``min_s``, ``compile_s`` (lowering + compilation, timed separately from the
-      runs), ``batch``, ``K``, ``A``, ``repeats`` and ``backend``.
+      runs), ``batch``, ``K``, ``A``, ``box``, ``repeats`` and ``backend``.
     """
     args = _random_instances(jax.random.key(seed), batch, K, A)
     args = jax.block_until_ready(args)
-    fn = jax.jit(project_batch)
+    fn = jax.jit(jax.vmap(project_into_box) if box else project_batch)
 
     t0 = time.perf_counter()
     compiled = fn.lower(*args).compile()
@@ -63,6 +72,7 @@ def benchmark_projection(
     return {
         "K": K,
         "A": A,
+        "box": box,
         "batch": batch,
         "repeats": repeats,
         "compile_s": round(compile_s, 4),
@@ -76,3 +86,4 @@ def benchmark_projection(
 if __name__ == "__main__":
     for k in (1, 2, 4):
         print(json.dumps(benchmark_projection(K=k)))
+    print(json.dumps(benchmark_projection(K=2, box=True)))

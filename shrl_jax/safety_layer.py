@@ -73,12 +73,17 @@ class ProjectionInfo(NamedTuple):
     multipliers and max_violation are 0, feasible is False and n_active is 0."""
 
 
-def _subset_masks(k: int) -> np.ndarray:
-    """All 2^k subsets of range(k) as a [2^k, k] bool array, smallest sets first.
+def _subset_masks(k: int, max_size: int | None = None) -> np.ndarray:
+    """The subsets of range(k) with at most `max_size` elements (all 2^k by default)
+    as a [P, k] bool array, smallest sets first.
 
     Ordering by size makes ``argmin`` prefer the smaller of two equally good sets.
     """
-    subsets = sorted(range(2**k), key=lambda s: (bin(s).count("1"), s))
+    size = k if max_size is None else max_size
+    subsets = sorted(
+        (s for s in range(2**k) if bin(s).count("1") <= size),
+        key=lambda s: (bin(s).count("1"), s),
+    )
     return np.array([[(s >> i) & 1 for i in range(k)] for s in subsets], dtype=bool)
 
 
@@ -209,6 +214,7 @@ def project_with_info(
     *,
     infeasible_penalty: float = DEFAULT_INFEASIBLE_PENALTY,
     zero_tol: float = DEFAULT_ZERO_TOL,
+    infeasible_fallback: bool = True,
 ) -> ProjectionInfo:
     """Exact safety-layer projection (paper eq. 3) with diagnostics.
 
@@ -221,14 +227,17 @@ def project_with_info(
       h: [K] or scalar thresholds ``h_i``.
       infeasible_penalty: ``rho`` of the infeasible fall-back (see below).
       zero_tol: rows with ``||g_i|| <= zero_tol`` are treated as constant in ``x``.
+      infeasible_fallback: False skips the infeasible fall-back (below), for callers
+        that discard the answer where ``feasible`` is False: there the action is
+        returned unchanged (correction, multipliers and n_active 0).
 
     Returns:
       A :class:`ProjectionInfo`.
 
     Method. Rows are first normalised to unit length (the feasible set is
     unchanged; violations become distances, so tolerances are scale-free), and the
-    problem is written for the displacement ``d = x - a``. For each of the ``2^K``
-    subsets ``S`` of rows, the candidate is the projection of ``a`` onto the affine
+    problem is written for the displacement ``d = x - a``. For each subset ``S`` of
+    at most ``min(K, A)`` rows, the candidate is the projection of ``a`` onto the affine
     set ``{g_i^T x = h_i - c_i, i in S}``, ``d = -G_S^T lam``, computed from a
     masked, unrolled QR factorisation of ``G_S^T`` (modified Gram-Schmidt; static
     shapes, rows outside ``S`` are zeroed). Rows linearly dependent on earlier rows
@@ -239,14 +248,18 @@ def project_with_info(
     one nearest ``a`` is returned. This is exact: the projection is the unique
     feasible point nearest ``a``, and it is itself a candidate, for the linearly
     independent subset of its active rows that carries non-negative multipliers
-    (which always exists). With one active constraint this reproduces the closed
+    (which always exists, and has at most A rows: no more are linearly independent
+    in A dimensions, so larger sets need not be enumerated). With one active constraint this reproduces the closed
     form of Dalal et al. (Limitation: a vertex formed by rows at an angle below
     about ``64 eps`` radians, 8e-6 in float32, is treated as degenerate; the
     instance may then be reported infeasible and take the fall-back below.)
 
-    Complexity: ``O(2^K (K^3 + K^2 A))`` per action, computed twice (feasible and
-    infeasible branches are both evaluated to keep the program branch-free). K is
-    limited to ``MAX_CONSTRAINTS`` (6); a larger K raises ValueError at trace time.
+    Complexity: ``O(P (K^3 + K^2 A))`` per action with ``P = sum_{j <= min(K, A)}
+    C(K, j)`` sets, plus ``O(2^K K^3)`` for the infeasible fall-back, which is
+    evaluated as well (the program is branch-free) unless ``infeasible_fallback``
+    is False. K = 2, A = 2: 4 sets; the box projection's K + 2A = 6 rows: 22 sets
+    (of 64). K is limited to ``MAX_CONSTRAINTS`` (6); a larger K raises ValueError
+    at trace time.
 
     Safe actions: if ``c_i + g_i^T a <= h_i`` holds for every row, ``a`` is returned
     bit-for-bit with correction exactly 0.0 (selected with ``where``).
@@ -341,15 +354,9 @@ def project_with_info(
     scale = jnp.max(jnp.abs(slack))
 
     # CANDIDATE ACTIVE SETS
-    masks = jnp.asarray(_subset_masks(k)) & ~zero[None, :]  # [P, K]
-    maskf = masks.astype(dtype)
-    empty = ~jnp.any(masks, axis=-1)
-    gram = gn @ gn.T
-    eye = jnp.eye(k, dtype=dtype)
-    m_exact = maskf[:, :, None] * maskf[:, None, :] * gram + eye * (1.0 - maskf)[
-        :, None, :
-    ]
-    rhs = -maskf * slack  # [P, K]
+    # Feasible branch: sets of at most A rows (see above); fall-back: all 2^K.
+    masks = jnp.asarray(_subset_masks(k, min(k, action.shape[-1]))) & ~zero[None, :]
+    empty = ~jnp.any(masks, axis=-1)  # masks: [P, K]
 
     # FEASIBLE BRANCH: exact projection onto each affine set, then select
     d, lam, used = _affine_projections(gn, masks, slack, dep_tol)
@@ -371,25 +378,37 @@ def project_with_info(
     feasible_x = jnp.any(primal_ok)
 
     # INFEASIBLE BRANCH: exact minimiser of the quadratic-penalty problem
-    rho = jnp.asarray(infeasible_penalty, dtype)
-    low_p = _cholesky(m_exact + eye / rho, 1.0 / rho)
-    lam_p = _cholesky_solve(low_p, rhs)
-    d_p = -lam_p @ gn
-    d_p_sg = jax.lax.stop_gradient(d_p)
-    viol_p = jnp.where(
-        zero[None, :],
-        0.0,
-        jnp.maximum(d_p_sg @ gn.T - jax.lax.stop_gradient(slack), 0.0),
-    )
-    objective_p = 0.5 * jnp.sum(d_p_sg * d_p_sg, -1) + 0.5 * rho * jnp.sum(
-        viol_p * viol_p, -1
-    )
-    idx_pen = jnp.argmin(objective_p)
+    if infeasible_fallback:
+        masks_p = jnp.asarray(_subset_masks(k)) & ~zero[None, :]  # [2^K, K]
+        maskf = masks_p.astype(dtype)
+        eye = jnp.eye(k, dtype=dtype)
+        m_exact = maskf[:, :, None] * maskf[:, None, :] * (gn @ gn.T) + eye * (
+            1.0 - maskf
+        )[:, None, :]
+        rho = jnp.asarray(infeasible_penalty, dtype)
+        low_p = _cholesky(m_exact + eye / rho, 1.0 / rho)
+        lam_p = _cholesky_solve(low_p, -maskf * slack)
+        d_p = -lam_p @ gn
+        d_p_sg = jax.lax.stop_gradient(d_p)
+        viol_p = jnp.where(
+            zero[None, :],
+            0.0,
+            jnp.maximum(d_p_sg @ gn.T - jax.lax.stop_gradient(slack), 0.0),
+        )
+        objective_p = 0.5 * jnp.sum(d_p_sg * d_p_sg, -1) + 0.5 * rho * jnp.sum(
+            viol_p * viol_p, -1
+        )
+        idx_pen = jnp.argmin(objective_p)
+        d_inf, lam_inf, set_inf = d_p[idx_pen], lam_p[idx_pen], masks_p[idx_pen]
+    else:  # the caller discards infeasible answers: leave the action as it is
+        d_inf = jnp.zeros_like(a_in)
+        lam_inf = jnp.zeros_like(slack)
+        set_inf = jnp.zeros(k, bool)
 
     # SELECT
-    d_sel = jnp.where(feasible_x, d[idx_feas], d_p[idx_pen])
-    lam_sel = jnp.where(feasible_x, lam[idx_feas], lam_p[idx_pen])
-    set_sel = jnp.where(feasible_x, used[idx_feas], masks[idx_pen])
+    d_sel = jnp.where(feasible_x, d[idx_feas], d_inf)
+    lam_sel = jnp.where(feasible_x, lam[idx_feas], lam_inf)
+    set_sel = jnp.where(feasible_x, used[idx_feas], set_inf)
     x = jnp.where(a_safe, a_in, a_in + d_sel)
     correction = jnp.where(a_safe, 0.0, _safe_norm(x - a_in))
     multipliers = jnp.where(a_safe | zero, 0.0, lam_sel / norm_safe)
@@ -503,7 +522,8 @@ def project_into_box(
     h_box = jnp.concatenate(
         [h, jnp.full(a_dim, high, jnp.float32), jnp.full(a_dim, -low, jnp.float32)]
     )
-    boxed = project_with_info(a_c, c_box, g_box, h_box)
+    # Only its feasible answer is used: no fall-back (the costly half at 6 rows).
+    boxed = project_with_info(a_c, c_box, g_box, h_box, infeasible_fallback=False)
     free = project_with_info(a_c, c, g, h)
     # Along d until the coordinate that carries most of it reaches its bound, then
     # clipped. (Stopping at the first coordinate to reach a bound would stop at once

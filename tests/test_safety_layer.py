@@ -225,6 +225,25 @@ def test_random_infeasible_fallback(proj, shape):
         assert err < 1e-2, (i, err)
 
 
+def test_without_fallback_feasible_answers_agree_and_infeasible_pass_through(
+    random_cases,
+):
+    """infeasible_fallback=False (the box projection's inner QP): the same answers
+    where feasible, the action unchanged and flagged where not."""
+    no_fallback = jax.jit(jax.vmap(lambda *x: project_with_info(*x, infeasible_fallback=False)))
+    (a, c, g, h), out, _ = random_cases[3, 2]
+    lean = jax.tree.map(np.asarray, no_fallback(*(v.astype(F32) for v in (a, c, g, h))))
+    assert out.feasible.all()
+    for field in ProjectionInfo._fields:
+        _close(getattr(lean, field), getattr(out, field), rtol=1e-6, atol=1e-7)
+    a2 = np.array([[0.5, 3.0]], F32)
+    g2 = np.array([[[1.0, 0.0], [-1.0, 0.0]]], F32)  # x0 <= -1 and x0 >= 1
+    bad = no_fallback(a2, np.zeros((1, 2), F32), g2, -np.ones((1, 2), F32))
+    assert not bool(bad.feasible[0]) and bool(bad.valid[0])
+    np.testing.assert_array_equal(bad.safe_action, a2)
+    assert float(bad.correction[0]) == 0.0 and int(bad.n_active[0]) == 0
+
+
 def test_infeasible_pair(proj1):
     """x0 <= -1 and -x0 <= -1: finite, feasible=False, x0 ~ 0, x1 untouched."""
     a = np.array([0.5, 3.0], F32)
