@@ -1,7 +1,7 @@
 """The safety tasks as brax `Env`s stepped by MuJoCo MJX.
 
 One env step (as in the reference): a non-finite action becomes zero (and is counted), the action
-is clipped to [-1, 1], physics runs for `dt` in `n_substeps` MJX steps (the ball's force is applied
+is clipped to [-1, 1] (`ACTION_BOUND`), physics runs for `dt` in `n_substeps` MJX steps (the ball's force is applied
 on every substep), and reward, cost and observation are computed from the post-step state.
 Episodes never terminate; `EpisodeWrapper` or `envs_mjx.wrappers.wrap_for_training` truncates
 them at `env.episode_length`.
@@ -24,6 +24,9 @@ from envs_mjx.agents import BallAgent, CarAgent
 from envs_mjx.tasks import CircleTask, RunTask
 
 XML_DIR = Path(__file__).parent / "xmls"
+ACTION_BOUND = 1.0
+"""Every task's actions lie in [-ACTION_BOUND, ACTION_BOUND]^A (the reference's box); a
+step clips to it, and the safety layer projects into it."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,7 +131,7 @@ class SafetyEnv(Env):
 
     def step(self, state: State, action: jax.Array, model=None) -> State:
         finite = jnp.all(jnp.isfinite(action))
-        action = jnp.where(finite, jnp.clip(action, -1.0, 1.0), 0.0)
+        action = jnp.where(finite, jnp.clip(action, -ACTION_BOUND, ACTION_BOUND), 0.0)
         prev = state.pipeline_state
         data = self._physics(prev, action, model)
         # A diverged solve must not poison the batch: keep the previous state, count it.

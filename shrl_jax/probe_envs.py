@@ -16,6 +16,8 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
 
+from envs_mjx.env import ACTION_BOUND
+
 BANDIT_TARGET = (0.3, -0.5)
 
 
@@ -59,7 +61,7 @@ class ProbeEnv(Env):
 
     def step(self, state: State, action: jax.Array) -> State:
         finite = jnp.all(jnp.isfinite(action))
-        action = jnp.where(finite, jnp.clip(action, -1.0, 1.0), 0.0)
+        action = jnp.where(finite, jnp.clip(action, -ACTION_BOUND, ACTION_BOUND), 0.0)
         key_obs, key_next = jax.random.split(state.info["probe_key"])
         if self.kind == "bandit":
             reward = -jnp.sum((action - jnp.asarray(BANDIT_TARGET)) ** 2)

@@ -3,7 +3,7 @@
 A `Shield` holds a task's learned linear cost model (paper eq. 2, `shrl_jax.cost_model`)
 and projects each proposed action onto the actions whose predicted next constraint
 values stay at or under the threshold h (paper eq. 3, `shrl_jax.safety_layer`), within
-the env's action box [-1, 1]^A::
+the env's action box [-1, 1]^A (`envs_mjx.env.ACTION_BOUND`)::
 
     a* = argmin_{x in [-1,1]^A} 1/2 ||x - clip(a)||^2  s.t.  c_i(s) + g_i(s)^T x <= h
     correction = ||clip(a) - a*||                       (paper sec. 4.3, eq. 4)
@@ -43,6 +43,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from envs_mjx.env import ACTION_BOUND
 from shrl_jax import safety_layer
 from shrl_jax.cost_model import CostModel, CostModelConfig
 
@@ -124,16 +125,18 @@ class Shield(NamedTuple):
             zero = jnp.zeros(batch, jnp.float32)
             return action, zero, self._metrics(zero, zero, zero, zero)
 
+        low, high = -ACTION_BOUND, ACTION_BOUND
+
         def one(o, c, a):
             g, b = self.model.apply(self.params, o)
             c_pred = c + b  # the drift term (zero unless the model learned one)
             h = jnp.full(c.shape, self.threshold, jnp.float32)
             if self.bounds == "box":
-                info = safety_layer.project_into_box(a, c_pred, g, h)
+                info = safety_layer.project_into_box(a, c_pred, g, h, low, high)
                 return info.safe_action, info.feasible, ~info.in_box_feasible
-            a_c = jnp.clip(a, -1.0, 1.0)
+            a_c = jnp.clip(a, low, high)
             info = safety_layer.project_with_info(a_c, c_pred, g, h)
-            executed = jnp.clip(info.safe_action, -1.0, 1.0)
+            executed = jnp.clip(info.safe_action, low, high)
             violated = jnp.any(c_pred + g @ executed > h + 1e-6)
             return executed, info.feasible, violated & info.feasible
 
@@ -142,7 +145,7 @@ class Shield(NamedTuple):
             flat(obs), flat(constraints), flat(action)
         )
         executed = executed.reshape(action.shape)
-        correction = jnp.linalg.norm(jnp.clip(action, -1.0, 1.0) - executed, axis=-1)
+        correction = jnp.linalg.norm(jnp.clip(action, low, high) - executed, axis=-1)
         intervened = (correction > 0).astype(jnp.float32)
         infeasible = 1.0 - feasible.reshape(batch).astype(jnp.float32)
         box_infeasible = box_infeasible.reshape(batch).astype(jnp.float32)

@@ -44,6 +44,8 @@ import optax
 from flax import struct
 from jax.flatten_util import ravel_pytree
 
+from envs_mjx.env import ACTION_BOUND
+
 if TYPE_CHECKING:
     from shrl_jax.rollout import Trainer
     from shrl_jax.trainer import RunConfig
@@ -550,7 +552,7 @@ def make_trpo_train(cfg: RunConfig, env, shield) -> Trainer:
         # SAFETY LAYER (safe_trpo): execute a* = shield(clip(a)). Clipping first (the
         # env clips anyway) makes the correction the shield's change, not the clip's.
         executed, _, safety_m = shield.apply(
-            obs, s.env.info["constraints"], jnp.clip(action, -1.0, 1.0)
+            obs, s.env.info["constraints"], jnp.clip(action, -ACTION_BOUND, ACTION_BOUND)
         )
         nxt = step_envs(venv, s.env, executed)
         # ROLLOUT: row t % rollout_steps of every seed's arrays (t unbatched).
