@@ -299,16 +299,27 @@ class TRPO:
 
     def fisher_vector_product(self, policy: dict, obs: jax.Array):
         """v -> (F + damping I) v on flat parameter vectors, F = the Hessian of the mean
-        KL at theta_old (= the Fisher information of the policy, TRPO paper sec. 6),
-        by a jvp of the KL's gradient. Returns (matvec, theta_old flat, unravel)."""
+        KL at theta_old (= the Fisher information of the policy, TRPO paper sec. 6).
+
+        Computed as J^T H J v (Gauss-Newton form), J the Jacobian of the policy's
+        outputs (mean, log_std) [N, A] each, H the KL's Hessian in those outputs at
+        pi_old: diag(exp(-2 log_std)) / N for the means, 2 / N for the log-stds, no
+        cross terms. This is F exactly, not an approximation: the KL's gradient in
+        the outputs is zero at pi_old, so the term with the outputs' second
+        derivatives vanishes. One jvp and one transposed jvp of the network per
+        product, about half the cost of differentiating the KL's gradient.
+        Returns (matvec, theta_old flat, unravel)."""
         flat, unravel = ravel_pytree(policy)
-        old = jax.lax.stop_gradient(self.dist(policy, obs))
-        kl_grad = jax.grad(lambda th: self.mean_kl(old, unravel(th), obs))
-        # linearize once: CG's iterations then reuse the linearised gradient.
-        _, hvp = jax.linearize(kl_grad, flat)
+        # linearize once: CG's iterations reuse the linearised network.
+        (_, log_std0), jvp = jax.linearize(lambda th: self.dist(unravel(th), obs), flat)
+        vjp = jax.linear_transpose(jvp, flat)
+        n = obs.shape[0]
+        h_mean = jax.lax.stop_gradient(jnp.exp(-2.0 * log_std0)) / n
 
         def matvec(v):
-            return hvp(v) + self.cfg.damping * v
+            d_mean, d_log_std = jvp(v)
+            (fv,) = vjp((h_mean * d_mean, (2.0 / n) * d_log_std))
+            return fv + self.cfg.damping * v
 
         return matvec, flat, unravel
 
@@ -325,32 +336,32 @@ class TRPO:
         scale = jnp.sqrt(2.0 * cfg.max_kl / jnp.where(usable, xhx, 1.0))
         full_step = jnp.where(usable, scale, 0.0) * jnp.where(usable, x, 0.0)
 
-        fracs = cfg.backtrack_coef ** jnp.arange(cfg.backtrack_iters, dtype=jnp.float32)
+        def candidate(carry):
+            """Tries coef^j of the full step; stops at the first that is accepted."""
+            j, _, _, _ = carry
+            th = theta0 + cfg.backtrack_coef ** j.astype(jnp.float32) * full_step
+            kl, gain = self.mean_kl(old, unravel(th), batch.obs), surr(th) - surr0
+            ok = usable & (kl <= cfg.max_kl) & (gain > 0.0)
+            ok = ok & jnp.isfinite(kl) & jnp.isfinite(gain)
+            return j + 1, ok, kl, gain
 
-        def evaluate(frac):
-            th = theta0 + frac * full_step
-            return self.mean_kl(old, unravel(th), batch.obs), surr(th)
-
-        # All candidates at once: under the seed vmap a while_loop would run every
-        # iteration anyway, and the candidates are cheap next to the CG solve.
-        kls, surrs = jax.vmap(evaluate)(fracs)
-        gains = surrs - surr0
-        ok = (
-            (kls <= cfg.max_kl)
-            & (gains > 0.0)
-            & jnp.isfinite(kls)
-            & jnp.isfinite(gains)
-        )
-        ok = ok & usable
-        accepted = jnp.any(ok)
-        j = jnp.argmax(ok)  # the first (largest) accepted candidate
-        theta = jnp.where(accepted, theta0 + fracs[j] * full_step, theta0)
-        new_policy = unravel(theta)
+        # A while loop, not all candidates at once: most steps are accepted at j = 0
+        # (mean backtracks 0.03-0.44 in the figure-3 sweeps), and under the seed vmap
+        # the loop runs only until every seed has accepted (or run out of candidates).
         zero = jnp.zeros((), jnp.float32)
+        tries, accepted, kl, gain = jax.lax.while_loop(
+            lambda c: ~c[1] & (c[0] < cfg.backtrack_iters),
+            candidate,
+            (jnp.zeros((), jnp.int32), jnp.zeros((), bool), zero, zero),
+        )
+        j = tries - 1  # the accepted candidate, when one was
+        frac = cfg.backtrack_coef ** j.astype(jnp.float32)
+        theta = jnp.where(accepted, theta0 + frac * full_step, theta0)
+        new_policy = unravel(theta)
         metrics = {
-            "train/kl": jnp.where(accepted, kls[j], zero),
+            "train/kl": jnp.where(accepted, kl, zero),
             "train/step_accepted": accepted.astype(jnp.float32),
-            "train/surrogate_gain": jnp.where(accepted, gains[j], zero),
+            "train/surrogate_gain": jnp.where(accepted, gain, zero),
             "train/backtracks": jnp.where(accepted, j, cfg.backtrack_iters).astype(
                 jnp.float32
             ),

@@ -87,22 +87,22 @@ def test_gae_scan_equals_python_loop_with_truncations_and_terminals():
     np.testing.assert_allclose(float(got[5, 1]), r[5, 1] - v[5, 1], rtol=1e-6)
 
 
+def _tiny_problem(algo: TRPO, key: jax.Array):
+    """(state, batch): 64 samples whose advantages favour a larger first action
+    component, so an improving step exists."""
+    k_init, k_obs, k_act, k_adv = jax.random.split(key, 4)
+    state = algo.init(k_init)
+    obs = jax.random.normal(k_obs, (64, 3))
+    action, logp = algo.sample(state.policy, obs, k_act)
+    adv = jax.random.normal(k_adv, (64,))
+    adv = adv + 2.0 * (action[:, 0] - jnp.mean(action[:, 0]))
+    return state, Batch(obs, action, logp, (adv - adv.mean()) / adv.std(), adv)
+
+
 @pytest.fixture(scope="module")
 def tiny():
     algo = TRPO(TINY, obs_size=3, action_size=2)
-
-    @jax.jit
-    def make(key):
-        k_init, k_obs, k_act, k_adv = jax.random.split(key, 4)
-        state = algo.init(k_init)
-        obs = jax.random.normal(k_obs, (64, 3))
-        action, logp = algo.sample(state.policy, obs, k_act)
-        adv = jax.random.normal(k_adv, (64,))
-        # advantages that favour a larger first action component: a step must exist
-        adv = adv + 2.0 * (action[:, 0] - jnp.mean(action[:, 0]))
-        return state, Batch(obs, action, logp, (adv - adv.mean()) / adv.std(), adv)
-
-    state, batch = make(jax.random.key(1))
+    state, batch = jax.jit(lambda k: _tiny_problem(algo, k))(jax.random.key(1))
     return algo, state, batch
 
 
@@ -142,6 +142,40 @@ def test_accepted_step_respects_kl_bound_and_improves(tiny):
     np.testing.assert_allclose(float(m["train/surrogate_gain"]), gain, rtol=1e-3)
     # the quadratic model makes the full step land near the bound (not far inside it)
     assert kl > 0.3 * TINY.max_kl
+
+
+def test_line_search_takes_the_first_accepted_candidate_per_seed():
+    """Vmapped over seeds, the early-exit line search gives each seed what it gets
+    alone, and its accepted candidate is the first: the one before it (a step
+    1 / coef larger) breaks the KL bound or does not improve the surrogate."""
+    # A wide trust region: the quadratic KL model overshoots, so some seeds backtrack.
+    cfg = TRPOConfig(hidden=(4,), max_kl=2.0, backtrack_coef=0.5)
+    algo = TRPO(cfg, obs_size=3, action_size=2)
+    n = 12
+    states, batches = jax.jit(jax.vmap(lambda k: _tiny_problem(algo, k)))(
+        jax.random.split(jax.random.key(3), n)
+    )
+    policies, m = jax.jit(jax.vmap(algo.policy_step))(states.policy, batches)
+    one = jax.jit(algo.policy_step)
+    backtracks = np.asarray(m["train/backtracks"])
+    assert (backtracks == 0).any() and ((backtracks > 0) & (backtracks < 10)).any(), backtracks
+    for i in range(n):
+        pick = lambda tree: jax.tree.map(lambda x: x[i], tree)
+        state, batch = pick(states), pick(batches)
+        alone, m_alone = one(state.policy, batch)
+        for a, b in zip(jax.tree.leaves(alone), jax.tree.leaves(pick(policies))):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+        assert float(m_alone["train/backtracks"]) == backtracks[i]
+        j = int(backtracks[i])
+        if not 0 < j < cfg.backtrack_iters:
+            continue
+        theta0, unravel = ravel_pytree(state.policy)
+        full = (ravel_pytree(alone)[0] - theta0) / cfg.backtrack_coef**j
+        larger = unravel(theta0 + cfg.backtrack_coef ** (j - 1) * full)
+        old = algo.dist(state.policy, batch.obs)
+        kl = float(algo.mean_kl(old, larger, batch.obs))
+        gain = float(algo.surrogate(larger, batch) - algo.surrogate(state.policy, batch))
+        assert kl > cfg.max_kl or gain <= 0.0, (i, j, kl, gain)
 
 
 def test_rejected_step_keeps_the_policy(tiny):
