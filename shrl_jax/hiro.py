@@ -257,16 +257,21 @@ def relabel(
         [batch.goal[:, None], diff[:, None], diff[:, None] + noise], axis=1
     )
     cands = jnp.clip(cands, -goal_range, goal_range)  # [B, N, k]
-    # g~_i = g~ + s_t - s_{t+i}: [B, N, c, k]
-    goals = cands[:, :, None, :] + (start[:, None, :] - batch.states[:, :, :k])[:, None]
-    states = jnp.broadcast_to(
-        batch.states[:, None], (b, num_candidates) + batch.states.shape[1:]
-    )
-    pred = low_action(states, goals)  # [B, N, c, A]
-    err = jnp.sum((batch.actions[:, None] - pred) ** 2, axis=-1)  # [B, N, c]
-    valid = (jnp.arange(c) < batch.length[:, None]).astype(err.dtype)  # [B, c]
-    score = -jnp.sum(err * valid[:, None], axis=-1)  # [B, N]
-    best = jnp.argmax(score, axis=-1)
+    to_start = start[:, None, :] - batch.states[:, :, :k]  # [B, c, k]
+    valid = (jnp.arange(c) < batch.length[:, None]).astype(jnp.float32)  # [B, c]
+
+    def score(cand):
+        """-sum_i ||a_i - mu_lo(s_i, g~_i)||^2 of one candidate per window [B, k],
+        with g~_i = g~ + s_t - s_{t+i}."""
+        pred = low_action(batch.states, cand[:, None, :] + to_start)  # [B, c, A]
+        err = jnp.sum((batch.actions - pred) ** 2, axis=-1)  # [B, c]
+        return -jnp.sum(err * valid, axis=-1)
+
+    # One candidate at a time: the low policy's activations for all N candidates at
+    # once ([seeds, B, N, c, 64] under the seed vmap, 41 MB per layer at 16 seeds)
+    # leave the cache, and that ran the relabelling at a third of the matmul rate.
+    scores = jax.lax.map(score, jnp.swapaxes(cands, 0, 1))  # [N, B]
+    best = jnp.argmax(scores.T, axis=-1)
     chosen = jnp.take_along_axis(cands, best[:, None, None], axis=1)[:, 0]
     return chosen, best
 
