@@ -8,7 +8,8 @@ importance-sampled surrogate (TRPO paper, eq. 14)::
 
 by the natural-gradient step of its linear/quadratic model (TRPO paper, appendix C):
 g = grad L, x = F^-1 g by `cg_iters` conjugate-gradient iterations on Fisher-vector
-products (F v = the jvp of the gradient of the mean KL, plus `damping` * v), the full
+products (F v = J^T H J v: the policy net's jvp and its transpose around the mean KL's
+Hessian in the net's outputs, plus `damping` * v), the full
 step sqrt(2 delta / x^T F x) x, and a backtracking line search over 0.8^j of it,
 j < 10, that accepts the first step whose exact mean KL is <= delta and whose exact
 surrogate improves; if none does, the policy is kept (`train/step_accepted` = 0).
