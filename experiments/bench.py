@@ -3,7 +3,7 @@
     python -m experiments.bench [envs|safety|trainers|all] [--quick]
 
 envs: env steps/s of each task (preset bsg14, the only version the reference package ships) at
-batch 1, 256, 1024 and 4096: uniformly random actions, every substep, restarts included. The
+batch 1, 256, 1024 and 4096 (`--quick`: 1024): uniformly random actions, every substep, restarts included. The
 batch is split over one worker process per core, each pinned to its core (the hang-free way to
 use both cores, see README "Hangs"); the table gives the sum. Beside it, in the same run: the
 pybullet reference (one env, if `make reference` installed it) and plain MuJoCo C stepping the
@@ -175,7 +175,9 @@ def machine_stamp() -> str:
 
 def bench_envs(quick: bool) -> str:
     load_start = os.getloadavg()[0]
-    batches = [1, 1024] if quick else [1, 256, 1024, 4096]
+    # Quick: the batch of the headline figure only (`all --quick` took 5.2 min warm with
+    # batch 1 as well; each batch is a worker start and a compile-cache load per core).
+    batches = [1024] if quick else [1, 256, 1024, 4096]
     # The same rollout length in both modes, so a full run reuses the quick run's compiled
     # programs from the persistent cache.
     steps, repeats = (100, 3) if quick else (100, 5)
@@ -200,7 +202,8 @@ def bench_envs(quick: bool) -> str:
         f"### Env throughput\n\nCommand: `{cmd}` (preset bsg14, random actions, restarts "
         f"included; medians of {repeats} repeats)\n\nMachine: {machine_stamp()}\n\n"
         f"{header}\n" + "\n".join(rows) + "\n\n"
-        f"1-minute load average: {load_start:.2f} at the start, {os.getloadavg()[0]:.2f} at the "
+        + ("Quick run: batch 1024 only (the full run adds 1, 256 and 4096).\n\n" if quick else "")
+        + f"1-minute load average: {load_start:.2f} at the start, {os.getloadavg()[0]:.2f} at the "
         "end (about 2 means both cores were busy with this benchmark alone).\n"
     )
 
