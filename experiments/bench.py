@@ -3,8 +3,8 @@
     python -m experiments.bench [envs|safety|trainers|all] [--quick]
 
 envs: env steps/s of each task (preset bsg14, the only version the reference package ships) at
-batch 1, 256, 1024 and 4096 (`--quick`: 1024): uniformly random actions, every substep, restarts included. The
-batch is split over one worker process per core, each pinned to its core (the hang-free way to
+batch 1, 256, 1024 and 4096 (`--quick`: 1024): uniformly random actions, every substep,
+restarts included. The batch is split over one worker process per core, each pinned to its core (the hang-free way to
 use both cores, see README "Hangs"); the table gives the sum. Beside it, in the same run: the
 pybullet reference (one env, if `make reference` installed it) and plain MuJoCo C stepping the
 same MJCF in a single-thread loop. Figures are medians of several timed repeats.
