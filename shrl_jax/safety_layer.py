@@ -237,8 +237,8 @@ def project_with_info(
     Method. Rows are first normalised to unit length (the feasible set is
     unchanged; violations become distances, so tolerances are scale-free), and the
     problem is written for the displacement ``d = x - a``. For each subset ``S`` of
-    at most ``min(K, A)`` rows, the candidate is the projection of ``a`` onto the affine
-    set ``{g_i^T x = h_i - c_i, i in S}``, ``d = -G_S^T lam``, computed from a
+    at most ``min(K, A)`` rows, the candidate is the projection of ``a`` onto the
+    affine set ``{g_i^T x = h_i - c_i, i in S}``, ``d = -G_S^T lam``, computed from a
     masked, unrolled QR factorisation of ``G_S^T`` (modified Gram-Schmidt; static
     shapes, rows outside ``S`` are zeroed). Rows linearly dependent on earlier rows
     of ``S`` (duplicates, parallel rows; orthogonal component below ``64 eps``) are
@@ -249,10 +249,11 @@ def project_with_info(
     feasible point nearest ``a``, and it is itself a candidate, for the linearly
     independent subset of its active rows that carries non-negative multipliers
     (which always exists, and has at most A rows: no more are linearly independent
-    in A dimensions, so larger sets need not be enumerated). With one active constraint this reproduces the closed
-    form of Dalal et al. (Limitation: a vertex formed by rows at an angle below
-    about ``64 eps`` radians, 8e-6 in float32, is treated as degenerate; the
-    instance may then be reported infeasible and take the fall-back below.)
+    in A dimensions, so larger sets need not be enumerated). With one active
+    constraint this reproduces the closed form of Dalal et al. (Limitation: a vertex
+    formed by rows at an angle below about ``64 eps`` radians, 8e-6 in float32, is
+    treated as degenerate; the instance may then be reported infeasible and take the
+    fall-back below.)
 
     Complexity: ``O(P (K^3 + K^2 A))`` per action with ``P = sum_{j <= min(K, A)}
     C(K, j)`` sets, plus ``O(2^K K^3)`` for the infeasible fall-back, which is
