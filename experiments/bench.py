@@ -4,10 +4,11 @@
 
 envs: env steps/s of each task (preset bsg14, the only version the reference package ships) at
 batch 1, 256, 1024 and 4096 (`--quick`: 1024): uniformly random actions, every substep,
-restarts included. The batch is split over one worker process per core, each pinned to its core (the hang-free way to
-use both cores, see README "Hangs"); the table gives the sum. Beside it, in the same run: the
-pybullet reference (one env, if `make reference` installed it) and plain MuJoCo C stepping the
-same MJCF in a single-thread loop. Figures are medians of several timed repeats.
+restarts included. The batch is split over one worker process per core, each pinned to its
+core (the hang-free way to use both cores, see README "Hangs"); the table gives the sum.
+Beside it, in the same run: the pybullet reference (one env, if `make reference` installed
+it) and plain MuJoCo C stepping the same MJCF in a single-thread loop. Figures are medians
+of several timed repeats.
 
 trainers: every registered algorithm at 1, 4, 16, 64 seeds against Stable-Baselines3's TD3
 and sb3-contrib's TRPO on the pybullet reference, and against the machine's matmul rate

@@ -43,6 +43,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from experiments import peers as peers_mod
+
 ROOT = Path(__file__).resolve().parent.parent
 SEED_COUNTS = (1, 4, 16, 64)
 PEER_OF = {"td3": "td3", "hiro": "td3", "trpo": "trpo"}
@@ -295,7 +297,6 @@ def plan(algos: tuple[str, ...], quick: bool) -> dict:
 def run(quick: bool, only: tuple[str, ...] = ()) -> dict:
     """Every measurement of one benchmark run (the raw dicts); `only`: a subset of
     the registered algorithms (default: all of them)."""
-    from experiments import peers as peers_mod
     from shrl_jax.trainer import ALGOS
 
     unknown = [a for a in only if a not in ALGOS]
@@ -411,25 +412,29 @@ def peer_rate(p: dict) -> tuple[float | None, bool, dict]:
 
 
 PEER_LABEL = {"td3": "SB3 TD3", "trpo": "sb3-contrib TRPO"}
-PEER_ENV_ID = {"ball_run": "SafetyBallRun-v0", "car_run": "SafetyCarRun-v0"}
+
+
+def peer_summary(p: dict) -> dict:
+    """One peer measurement as the tables show it: {"peer", "label", "rate", "flagged",
+    **peer_rate's extras}."""
+    rate, flagged, extra = peer_rate(p)
+    name = p["peer"]
+    return {"peer": name, "label": PEER_LABEL[name], "rate": rate, "flagged": flagged, **extra}
 
 
 def peer_of(peers: list[dict], algo: str, env: str) -> dict | None:
-    """The clean peer measurement an algorithm of ours is compared with on `env`:
-    {"label", "rate", "flagged", **peer_rate's extras}, or None if there is none."""
+    """The summary of the peer measurement an algorithm of ours is compared with on
+    `env`, or None if there is none (or it failed)."""
     name = PEER_OF.get(_base(algo))
     p = next(
         (
             q
             for q in peers
-            if "error" not in q and q["peer"] == name and q["env_id"] == PEER_ENV_ID.get(env)
+            if "error" not in q and q["peer"] == name and q["env_id"] == peers_mod.ENV_IDS.get(env)
         ),
         None,
     )
-    if p is None:
-        return None
-    rate, flagged, extra = peer_rate(p)
-    return {"peer": name, "label": PEER_LABEL[name], "rate": rate, "flagged": flagged, **extra}
+    return None if p is None else peer_summary(p)
 
 
 def time_split(r: dict, peak: float, upd: float) -> dict:
@@ -629,7 +634,7 @@ def render(res: dict, machine: str) -> str:
             "peer ms/update | peer ms rest/step | speed-up | target | clean (peer) |",
             "|---|---|---|---|---|---|---|---|---|---|",
         ]
-        for env in PEER_ENV_ID:
+        for env in peers_mod.ENV_IDS:
             for algo in res["algos"]:
                 mine = _find(one_dev, algo=algo, env=env, seeds=COMPARE_SEEDS)
                 p = peer_of(peers, algo, env)
@@ -658,8 +663,7 @@ def render(res: dict, machine: str) -> str:
             "|---|---|---|---|---|---|",
         ]
         for q in peers:
-            env = next(e for e, i in PEER_ENV_ID.items() if i == q["env_id"])
-            p = peer_of(peers, q["peer"], env)
+            p = peer_summary(q)
             lines.append(f"| {q['env_id']} | {_peer_cells(p)} | {p['n_clean']}/{p['n']} |")
         v = res.get("peer_versions") or {}
         lines += [
