@@ -339,25 +339,24 @@ class TRPO:
 
         def candidate(carry):
             """Tries coef^j of the full step; stops at the first that is accepted."""
-            j, _, _, _ = carry
+            j, _, _, _, _ = carry
             th = theta0 + cfg.backtrack_coef ** j.astype(jnp.float32) * full_step
             kl, gain = self.mean_kl(old, unravel(th), batch.obs), surr(th) - surr0
             ok = usable & (kl <= cfg.max_kl) & (gain > 0.0)
             ok = ok & jnp.isfinite(kl) & jnp.isfinite(gain)
-            return j + 1, ok, kl, gain
+            return j + 1, ok, kl, gain, th
 
         # A while loop, not all candidates at once: most steps are accepted at j = 0
         # (mean backtracks 0.03-0.44 in the figure-3 sweeps), and under the seed vmap
         # the loop runs only until every seed has accepted (or run out of candidates).
         zero = jnp.zeros((), jnp.float32)
-        tries, accepted, kl, gain = jax.lax.while_loop(
+        tries, accepted, kl, gain, tried = jax.lax.while_loop(
             lambda c: ~c[1] & (c[0] < cfg.backtrack_iters),
             candidate,
-            (jnp.zeros((), jnp.int32), jnp.zeros((), bool), zero, zero),
+            (jnp.zeros((), jnp.int32), jnp.zeros((), bool), zero, zero, theta0),
         )
         j = tries - 1  # the accepted candidate, when one was
-        frac = cfg.backtrack_coef ** j.astype(jnp.float32)
-        theta = jnp.where(accepted, theta0 + frac * full_step, theta0)
+        theta = jnp.where(accepted, tried, theta0)
         new_policy = unravel(theta)
         metrics = {
             "train/kl": jnp.where(accepted, kl, zero),
