@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import dataclasses
 
-# First, before brax or anything else imports mujoco.mjx and prints the warp noise.
+# First: linear algebra that cannot wedge XLA's CPU thread pool (README, "Hangs"), then
+# mujoco.mjx before brax or anything else imports it and prints the warp noise.
+from envs_mjx import _runtime  # noqa: F401  isort: skip
 from envs_mjx._mjx import mjx  # noqa: F401  isort: skip
 from envs_mjx.env import PRESETS, TASKS, EnvConfig, SafetyEnv
 
