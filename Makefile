@@ -23,13 +23,13 @@ $(STAMP): pyproject.toml
 # call also trains and caches the task's cost model). The full experiment:
 # python -m experiments.run env=car_run algo=safe_hiro
 run: $(STAMP)
-	$(PY) -m experiments.launch -- $(PY) -m experiments.run env=ball_run algo=safe_hiro steps=20000
+	$(PY) -m experiments.run env=ball_run algo=safe_hiro steps=20000
 
 test: $(STAMP)
-	$(PY) -m experiments.launch -- $(PY) -m pytest -q
+	$(PY) -m pytest -q
 
 test-slow: $(STAMP)
-	$(PY) -m experiments.launch -- $(PY) -m pytest -q -m slow
+	$(PY) -m pytest -q -m slow
 
 # The real pybullet benchmark, only for recording reference data and measuring peers.
 reference: $(REF_STAMP)

@@ -2,8 +2,8 @@
 
 They take world-frame agent kinematics (base centre of mass position and velocity) and the
 clipped action, so the same code scores MJX states and states recorded from the pybullet
-reference (tests/data/). Formulas: ../shared/reference/bullet_safety_gym.md, read from the
-reference's source.
+reference (tests/data/). The formulas are the reference's (bullet-safety-gym 1.4.0), read
+from its source.
 """
 
 from __future__ import annotations

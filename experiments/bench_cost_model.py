@@ -6,8 +6,8 @@
 Prints, per task: the collector's compile time, the time and env steps/s of collecting
 `samples` uniform-random-action transitions (compiled, steady state), and the compile
 and run time of the jitted training loop (epochs x samples/512 Adam steps).
-Run it pinned to one core (python -m experiments.launch -- ...); on a shared machine
-the figures vary with the load, so give the load average with them.
+For one-core figures run it under `taskset -c 0`; on a shared machine the figures vary
+with the load, so give the load average with them.
 """
 
 from __future__ import annotations

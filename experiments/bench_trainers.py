@@ -284,10 +284,12 @@ def plan(algos: tuple[str, ...], quick: bool) -> dict:
         peer_envs = ("ball_run",)
     else:
         ours = [(a, "ball_run", s, 1) for a in algos for s in SEED_COUNTS]
-        # Beside the peers on CarRun, and on 2 devices: one algorithm per peer family
-        # (the car's compile is the longest; HIRO's updates are TD3's).
+        # Beside the peers on CarRun: td3 (the car's compile is the longest). On every
+        # core, one XLA device per core (what `experiments.run` does by default).
         ours += [(a, "car_run", COMPARE_SEEDS, 1) for a in bases if a == "td3"]
-        two = [(a, "ball_run", COMPARE_SEEDS, 2) for a in bases if a in ("td3", "trpo")]
+        every = len(_cores())
+        two = [(a, "ball_run", COMPARE_SEEDS, every) for a in bases
+               if a in ("td3", "hiro", "trpo") and every > 1]
         peer_envs = ("ball_run", "car_run")
     peer_names = sorted({PEER_OF[_base(a)] for a in algos if _base(a) in PEER_OF})
     peers = [(p, e) for e in peer_envs for p in peer_names]
@@ -338,7 +340,7 @@ def run(quick: bool, only: tuple[str, ...] = ()) -> dict:
         task.big = seeds >= BIG_SEEDS
         tasks.append(task)
     results = jobs.parallel(tasks)
-    # 2 devices use both cores: alone.
+    # Every core, one device each: alone.
     all_cores = ",".join(str(c) for c in jobs.cores)
     for algo, env, seeds, dev in p["two_devices"]:
         if len(jobs.cores) < dev:
@@ -681,12 +683,12 @@ def render(res: dict, machine: str) -> str:
     two = [r for r in ours if "error" not in r and r["devices"] > 1]
     if two:
         lines += [
-            "#### 1 vs 2 simulated CPU devices (seed axis sharded, "
-            f"{COMPARE_SEEDS} seeds)",
+            "#### One core vs every core (seed axis sharded over one XLA CPU device per "
+            f"core, the default of `python -m experiments.run`; {COMPARE_SEEDS} seeds)",
             "",
-            "| algo | 1 device, 1 core: env steps/s | 2 devices, 2 cores | speed-up | "
-            "compile s (2 devices) |",
-            "|---|---|---|---|---|",
+            "| algo | 1 device, 1 core: env steps/s | devices = cores | env steps/s | "
+            "speed-up | target | compile s |",
+            "|---|---|---|---|---|---|---|",
         ]
         for r in two:
             one = _find(one_dev, algo=r["algo"], env=r["env"], seeds=r["seeds"])
@@ -695,10 +697,13 @@ def render(res: dict, machine: str) -> str:
                 if one
                 else "n/a"
             )
+            ratio = one and r["env_steps_per_s"] / one["env_steps_per_s"]
+            target = 0.9 * r["devices"]  # issue 14: >= 1.8x on 2 cores
+            verdict = "n/a" if not one else ("met" if ratio >= target else "missed")
             lines.append(
                 f"| {r['algo']} | {_fmt_rate(one and one['env_steps_per_s'])} | "
-                f"{_fmt_rate(r['env_steps_per_s'], r['learn']['flagged'])} | {sp} | "
-                f"{r['compile_s']:.0f} |"
+                f"{r['devices']} | {_fmt_rate(r['env_steps_per_s'], r['learn']['flagged'])} | "
+                f"{sp} | >= {target:.1f}x: {verdict} | {r['compile_s']:.0f} |"
             )
         lines.append("")
 

@@ -1,17 +1,14 @@
-"""Runs a command the way this project runs everything on CPU: pinned to one core.
+"""An optional supervisor for a command: a wall-clock limit, restarts, core placement.
 
-    python -m experiments.launch [--cores 0] [--timeout SECONDS]
+    python -m experiments.launch [--timeout SECONDS] [--cores 0,1]
                                  [--retries N --retry-append resume=true] -- CMD ...
 
-XLA's CPU runtime was seen to wedge (every thread idle in its Eigen pool, block_until_ready
-never returning) in 9 of ~50 unpinned batched MJX runs on a 2-core machine, and in none of ~40
-runs pinned with taskset. So the default pins the command to one core (the first this process
-may use), and an optional wall-clock timeout turns a hang into a failure. Set
-SHRL_NO_PIN=1 to run unpinned.
-
-With `--retries N`, a command that ends with the watchdog's hang exit code (75, see
-shrl_jax/watchdog.py) is started again, at most N times, with `--retry-append` words added
-(for a run: `resume=true`, so it continues from its last checkpoint).
+Nothing needs it: runs, tests, sweeps and benchmarks use every core and do not wedge
+(README, "Hangs"). It is for long jobs on shared machines. `--timeout` turns a stall into a
+failure (exit 124); with `--retries N`, a command that ends with the watchdog's hang exit
+code (75, shrl_jax/watchdog.py) is started again, at most N times, with `--retry-append`
+words added (for a run: `resume=true`, so it continues from its last checkpoint);
+`--cores` places the command on those cores (taskset), with one XLA device per core.
 """
 
 from __future__ import annotations
@@ -22,17 +19,26 @@ import subprocess
 import sys
 
 
-def pinned_command(cmd: list[str], cores: str | None) -> list[str]:
-    if os.environ.get("SHRL_NO_PIN") == "1" or not hasattr(os, "sched_getaffinity"):
+def placed_command(cmd: list[str], cores: str | None) -> list[str]:
+    """`cmd` on the cores `cores` (a taskset list), or unchanged when None."""
+    if cores is None or not hasattr(os, "sched_getaffinity"):
         return cmd
-    if cores is None:
-        cores = str(min(os.sched_getaffinity(0)))
     return ["taskset", "-c", cores, *cmd]
+
+
+def placed_env(cores: str | None) -> dict:
+    """The environment for a placed command: one XLA CPU device per core it owns."""
+    env = dict(os.environ)
+    if cores is not None and "JAX_NUM_CPU_DEVICES" not in env:
+        n = sum(len(range(int(a), int(b or a) + 1))
+                for a, _, b in (part.partition("-") for part in cores.split(",")))
+        env["JAX_NUM_CPU_DEVICES"] = str(n)
+    return env
 
 
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="python -m experiments.launch")
-    parser.add_argument("--cores", default=None, help="taskset core list (default: one core)")
+    parser.add_argument("--cores", default=None, help="taskset core list (default: every core)")
     parser.add_argument("--timeout", type=float, default=None, help="seconds before it is killed")
     parser.add_argument("--retries", type=int, default=0, help="restarts after a hang (exit 75)")
     parser.add_argument("--retry-append", action="append", default=[],
@@ -46,7 +52,8 @@ def main(argv: list[str]) -> int:
 
     for attempt in range(args.retries + 1):
         try:
-            code = subprocess.run(pinned_command(cmd, args.cores), timeout=args.timeout).returncode
+            code = subprocess.run(placed_command(cmd, args.cores), env=placed_env(args.cores),
+                                  timeout=args.timeout).returncode
         except subprocess.TimeoutExpired:
             print(f"error: {' '.join(cmd)} exceeded {args.timeout:.0f} s and was killed",
                   file=sys.stderr)

@@ -7,8 +7,10 @@
     python -m experiments.sweep help
 
 Each cell (one algorithm on one task) is one `experiments.run` with its seeds vmapped,
-started through `experiments.launch` (pinned to one core, a wall-clock limit, restarted
-from its last checkpoint after a hang), `workers` cells side by side (one per core).
+`workers` cells side by side, each placed on a core of its own (independent cells scale
+better as processes than as devices sharing one thread pool), supervised by
+`experiments.launch` (a wall-clock limit; restarted from its last checkpoint if its
+watchdog reports a stall).
 The sweep is resumable cell by cell: a cell whose run directory holds summary.json is
 done and skipped, an unfinished one is resumed from its last checkpoint. Any other
 `key=value` that `experiments.run` accepts (e.g. `hiro.eta=0.2`, `steps=100000`) is passed

@@ -2,7 +2,7 @@
 
 Twin critics, target policy smoothing (noise N(0, 0.2) clipped to +-0.5, in action units
 scaled by the action's half-range), actor and target updates every `policy_delay` critic
-updates, Polyak targets with `tau`. See ../shared/reference/algorithms.md ("TD3").
+updates, Polyak targets with `tau`.
 
 The critic regresses onto (TD3 paper, eq. 10; terminal = 1 only on a true termination,
 never on a time-limit truncation)::

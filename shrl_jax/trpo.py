@@ -1,7 +1,6 @@
 """TRPO (Schulman et al. 2015) and safe-TRPO as pure JAX, inside the scan trainer.
 
-See ../shared/reference/algorithms.md ("TRPO and safe-TRPO"). One update maximises the
-importance-sampled surrogate (TRPO paper, eq. 14)::
+One update maximises the importance-sampled surrogate (TRPO paper, eq. 14)::
 
     L(theta) = E[ pi_theta(a|s) / pi_old(a|s) * A(s, a) ]
     s.t.       KL_mean(pi_old || pi_theta) <= delta

@@ -216,7 +216,8 @@ def test_render_tables_and_verdicts():
     row1 = next(ln for ln in text.splitlines() if ln.startswith("| td3 | 1 | 1 |"))
     assert row1.split("|")[8].strip() == "6.0x"
     assert "| SafetyBallRun-v0 | SB3 TD3 | 250 | 2.80 | 0.70 | 3/3 |" in text
-    assert "0.90x" in text  # 2 devices vs 1: 28,800 / 32,000 env steps/s
+    # 2 devices vs 1: 28,800 / 32,000 env steps/s, short of 0.9 x 2 devices.
+    assert "| 0.90x | >= 1.8x: missed |" in text
     assert "400 us per seed-update at 1 seed (70 GFLOP/s, 70% of the peak" in text
     assert "1 of 4 measurements of ours" in text
 

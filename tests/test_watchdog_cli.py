@@ -1,4 +1,4 @@
-"""The hang watchdog, the pinned launcher and the shared key=value parser (no JAX needed)."""
+"""The hang watchdog, the supervising launcher and the shared key=value parser."""
 
 import subprocess
 import sys
@@ -7,7 +7,7 @@ import time
 import pytest
 
 from experiments.cli import parse_overrides
-from experiments.launch import pinned_command
+from experiments.launch import placed_command, placed_env
 from shrl_jax.watchdog import HANG_EXIT_CODE, Watchdog
 
 
@@ -43,12 +43,14 @@ def test_watchdog_ends_a_hung_process_with_its_exit_code():
     assert "sleeping chunk" in out.stderr
 
 
-def test_launcher_pins_to_one_core(monkeypatch):
-    monkeypatch.delenv("SHRL_NO_PIN", raising=False)
-    cmd = pinned_command(["python", "-V"], None)
-    assert cmd[:2] == ["taskset", "-c"] and cmd[2].isdigit() and cmd[3:] == ["python", "-V"]
-    monkeypatch.setenv("SHRL_NO_PIN", "1")
-    assert pinned_command(["python", "-V"], None) == ["python", "-V"]
+def test_launcher_places_only_when_asked(monkeypatch):
+    assert placed_command(["python", "-V"], None) == ["python", "-V"]
+    assert placed_command(["python", "-V"], "0,2-3") == ["taskset", "-c", "0,2-3", "python", "-V"]
+    monkeypatch.delenv("JAX_NUM_CPU_DEVICES", raising=False)
+    assert placed_env("0,2-3")["JAX_NUM_CPU_DEVICES"] == "3"  # one XLA device per core
+    assert "JAX_NUM_CPU_DEVICES" not in placed_env(None)
+    monkeypatch.setenv("JAX_NUM_CPU_DEVICES", "1")  # the user's count wins
+    assert placed_env("0,1")["JAX_NUM_CPU_DEVICES"] == "1"
 
 
 DEFAULTS = {"env": "ball_run", "steps": 100, "lr": 0.001, "resume": False}
