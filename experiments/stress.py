@@ -210,7 +210,7 @@ def main(argv: list[str]) -> int:
               f"{_speed(r['speed']['rollout'])} env steps/s per process, trainer "
               f"{_speed(r['speed']['trainer'])}, in {r['elapsed_s']:.0f} s", flush=True)
     if cfg["record"]:
-        from experiments.bench import machine_stamp, write_section
+        from experiments.bench.report import machine_stamp, write_section
 
         lines = [
             "### Hang matrix (unpinned)" if not cfg["pin"] else "### Hang stress test (pinned)",

@@ -9,37 +9,37 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import bench, bench_trainers, peers
-from shrl_jax import bench_trainer as bt
+from experiments.bench import flops, peers, report, timing, trainer_speed
+from experiments.bench import trainers as bench_trainers
 
 
 def test_flop_fraction_by_hand():
     # 30 MFLOP per step at 1,000 steps/s is 30 GFLOP/s: half of a 60 GFLOP/s peak.
-    assert bt.flop_fraction(30e6, 1000.0, 60e9) == pytest.approx(0.5)
-    assert bt.flop_fraction(0.0, 1000.0, 60e9) == 0.0
+    assert flops.flop_fraction(30e6, 1000.0, 60e9) == pytest.approx(0.5)
+    assert flops.flop_fraction(0.0, 1000.0, 60e9) == 0.0
     with pytest.raises(ValueError):
-        bt.flop_fraction(1.0, 1.0, 0.0)
+        flops.flop_fraction(1.0, 1.0, 0.0)
 
 
 def test_summarize_uses_clean_repeats_and_flags_too_few():
-    s = bt.summarize([1.0, 2.0, 3.0, 100.0], [False, False, False, True])
+    s = timing.summarize([1.0, 2.0, 3.0, 100.0], [False, False, False, True])
     assert s == {"median": 2.0, "n": 4, "n_clean": 3, "flagged": False}
     # Two clean of four: the median of all four, flagged.
-    s = bt.summarize([1.0, 2.0, 3.0, 100.0], [False, True, False, True])
+    s = timing.summarize([1.0, 2.0, 3.0, 100.0], [False, True, False, True])
     assert s["median"] == 2.5 and s["flagged"] and s["n_clean"] == 2
-    assert bt.summarize([], [])["flagged"]
+    assert timing.summarize([], [])["flagged"]
 
 
 def test_disturbance_counts_other_work_in_cores():
     before = {"wall": 10.0, "own_cpu": 5.0, "busy": 100.0}
     # 2 s wall, we used 2 CPU s, the machine 2.2: other work 0.1 core -> clean.
-    quiet = bt.disturbance(before, {"wall": 12.0, "own_cpu": 7.0, "busy": 102.2})
+    quiet = timing.disturbance(before, {"wall": 12.0, "own_cpu": 7.0, "busy": 102.2})
     assert quiet["other_load"] == pytest.approx(0.1) and not quiet["disturbed"]
     # The machine used 3.2 CPU s: another process took 0.6 core -> disturbed.
-    busy = bt.disturbance(before, {"wall": 12.0, "own_cpu": 7.0, "busy": 103.2})
+    busy = timing.disturbance(before, {"wall": 12.0, "own_cpu": 7.0, "busy": 103.2})
     assert busy["other_load"] == pytest.approx(0.6) and busy["disturbed"]
     # No /proc/stat: nothing can be said, the repeat counts as clean.
-    blind = bt.disturbance(
+    blind = timing.disturbance(
         {**before, "busy": None}, {"wall": 12.0, "own_cpu": 7.0, "busy": None}
     )
     assert blind["other_load"] is None and not blind["disturbed"]
@@ -47,21 +47,21 @@ def test_disturbance_counts_other_work_in_cores():
 
 def test_timed_repeats_retries_disturbed_until_enough_clean(monkeypatch):
     loads = iter([0.0, 0.9, 0.0, 0.9, 0.0, 0.0, 0.0])
-    monkeypatch.setattr(bt, "cpu_snapshot", dict)
+    monkeypatch.setattr(timing, "cpu_snapshot", dict)
 
     def fake_disturbance(before, after):
         load = next(loads)
-        return {"other_load": load, "disturbed": load > bt.OTHER_LOAD_LIMIT}
+        return {"other_load": load, "disturbed": load > timing.OTHER_LOAD_LIMIT}
 
-    monkeypatch.setattr(bt, "disturbance", fake_disturbance)
-    runs = bt.timed_repeats(lambda: {"wall_s": 1.0}, repeats=3)
+    monkeypatch.setattr(timing, "disturbance", fake_disturbance)
+    runs = timing.timed_repeats(lambda: {"wall_s": 1.0}, repeats=3)
     assert [r["disturbed"] for r in runs] == [False, True, False, True, False]
 
 
 def test_smallest_period():
-    assert bt.smallest_period([1, 2, 1, 2, 1, 2]) == 2
-    assert bt.smallest_period([5.0] * 8) == 1
-    assert bt.smallest_period([1, 2, 3, 4]) == 4
+    assert flops.smallest_period([1, 2, 1, 2, 1, 2]) == 2
+    assert flops.smallest_period([5.0] * 8) == 1
+    assert flops.smallest_period([1, 2, 3, 4]) == 4
 
 
 M, K, N = 8, 4, 3
@@ -93,13 +93,13 @@ def test_chunk_flops_follow_the_schedule_and_match_xla():
     closed = jax.make_jaxpr(chunk)(x, jnp.int32(0))
     light = 2 * M * K * K
     heavy = 2 * M * K * N + 2 * M * N * K + 2 * M * K * K
-    fl = bt.chunk_flops(closed, 0)
+    fl = flops.chunk_flops(closed, 0)
     # Steps 0..7: heavy at t = 4 only (t = 0 is still warm-up).
     expect = [light + (heavy if t >= 2 and t % 4 == 0 else 0) for t in range(8)]
     assert fl["sequence"] == expect
     assert fl["actual"] == pytest.approx(np.mean(expect))
     assert fl["xla"] == light + heavy  # costliest branch, body once
-    fl8 = bt.chunk_flops(closed, 8)  # steps 8..15: heavy at 8 and 12, period 4
+    fl8 = flops.chunk_flops(closed, 8)  # steps 8..15: heavy at 8 and 12, period 4
     assert fl8["period"] == 4 and fl8["actual"] == pytest.approx(light + heavy / 4)
     # XLA's own count of the compiled program agrees with the walker's "xla" mode
     # (XLA adds a few scalar ops for the loop counter).
@@ -113,7 +113,7 @@ def test_walker_counts_vmapped_matmuls_per_seed():
     w = jnp.ones((K, N))
     f = jax.vmap(lambda x: x @ w)
     closed = jax.make_jaxpr(lambda x, t: f(x))(jnp.ones((5, M, K)), jnp.int32(0))
-    assert bt._Walker("actual").closed(closed, [None, None])[0] == 5 * MATMUL
+    assert flops._Walker("actual").closed(closed, [None, None])[0] == 5 * MATMUL
 
 
 def test_write_section_inserts_then_replaces(tmp_path, monkeypatch):
@@ -121,9 +121,9 @@ def test_write_section_inserts_then_replaces(tmp_path, monkeypatch):
     path.write_text(
         "# Benchmarks\n\n<!-- bench:envs -->\nold envs\n<!-- /bench:envs -->\n"
     )
-    monkeypatch.setattr(bench, "BENCH_FILE", path)
-    bench.write_section("trainers", "first\n")
-    bench.write_section("trainers", "second\n")
+    monkeypatch.setattr(report, "BENCH_FILE", path)
+    report.write_section("trainers", "first\n")
+    report.write_section("trainers", "second\n")
     text = path.read_text()
     assert text.count("<!-- bench:trainers -->") == 1
     assert "second\n<!-- /bench:trainers -->" in text and "first" not in text
@@ -269,8 +269,8 @@ def test_learn_start_finds_nested_warmups():
     from shrl_jax.td3 import TD3Config
     from shrl_jax.trainer import RunConfig
 
-    assert bt._learn_start(RunConfig(algo="td3")) == 2500
-    assert bt._learn_start(RunConfig(algo="safe_td3", num_envs=4, steps=400)) == 625
+    assert trainer_speed._learn_start(RunConfig(algo="td3")) == 2500
+    assert trainer_speed._learn_start(RunConfig(algo="safe_td3", num_envs=4, steps=400)) == 625
 
     @dataclasses.dataclass(frozen=True)
     class Two:
@@ -283,30 +283,30 @@ def test_learn_start_finds_nested_warmups():
         num_envs: int = 1
         two: Two = Two()
 
-    assert bt._learn_start(Fake()) == 1000
+    assert trainer_speed._learn_start(Fake()) == 1000
 
 
 def test_chunk_quantum_covers_update_periods():
     from shrl_jax.trainer import RunConfig
 
     # TD3: the actor delay of 2 divides the quantum of 32.
-    assert bt._chunk_quantum(RunConfig(algo="td3")) == bt.CHUNK_QUANTUM
+    assert trainer_speed._chunk_quantum(RunConfig(algo="td3")) == trainer_speed.CHUNK_QUANTUM
     cfg = RunConfig(algo="td3")
     import dataclasses
 
     cfg = dataclasses.replace(cfg, td3=dataclasses.replace(cfg.td3, policy_delay=3))
-    assert bt._chunk_quantum(cfg) == 96
+    assert trainer_speed._chunk_quantum(cfg) == 96
 
 
 def test_chunk_size_by_hand():
     # TD3, 1 seed: ~2,000 env steps would be 64 quanta of 32, but 4 chunks must fit
     # in the 2,500-step warm-up: 512 steps.
-    assert bt.chunk_size(2000, 1, 32, 2500, 3) == 512
+    assert trainer_speed.chunk_size(2000, 1, 32, 2500, 3) == 512
     # 16 seeds: 2000 / 16 / 32 = 3.9 quanta -> 4 -> 128 steps.
-    assert bt.chunk_size(2000, 16, 32, 2500, 3) == 128
+    assert trainer_speed.chunk_size(2000, 16, 32, 2500, 3) == 128
     # TRPO, 16 seeds x 16 envs, 128-step rollouts, no warm-up: one rollout.
-    assert bt.chunk_size(2000, 256, 128, 0, 3) == 128
-    assert bt.chunk_size(100_000, 16, 128, 0, 3) == 128 * 64  # 48.8 quanta -> 64
+    assert trainer_speed.chunk_size(2000, 256, 128, 0, 3) == 128
+    assert trainer_speed.chunk_size(100_000, 16, 128, 0, 3) == 128 * 64  # 48.8 quanta -> 64
 
 
 def test_render_without_peers_or_matmul_and_with_a_failed_run():

@@ -1,35 +1,26 @@
-"""Throughput benchmarks; writes the tables of BENCHMARKS.md.
+"""Env throughput: env steps/s of each task against the pybullet reference and MuJoCo C.
 
-    python -m experiments.bench [envs|safety|trainers|all] [--quick]
-
-envs: env steps/s of each task (preset bsg14, the only version the reference package ships) at
-batch 1, 256, 1024 and 4096 (`--quick`: 1024): uniformly random actions, every substep,
-restarts included. The batch is split over one worker process per core, each pinned to its
-core (the hang-free way to use both cores, see README "Hangs"); the table gives the sum.
-Beside it, in the same run: the pybullet reference (one env, if `make reference` installed
-it) and plain MuJoCo C stepping the same MJCF in a single-thread loop. Figures are medians
-of several timed repeats.
-
-trainers: every registered algorithm at 1, 4, 16, 64 seeds against Stable-Baselines3's TD3
-and sb3-contrib's TRPO on the pybullet reference, and against the machine's matmul rate
-(`experiments/bench_trainers.py`).
+Preset bsg14 (the only version the reference package ships), batch 1, 256, 1024 and 4096
+(quick: 1024), uniformly random actions, every substep, restarts included. The batch is
+split over one worker process per core, each on its own core; the table gives the sum.
+Beside it, in the same run: the pybullet reference (one env, if `make reference`
+installed it) and plain MuJoCo C stepping the same MJCF in a single-thread loop. Figures
+are medians of several timed repeats.
 """
 
 from __future__ import annotations
 
-import datetime
 import json
 import os
-import platform
-import re
 import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-BENCH_FILE = ROOT / "BENCHMARKS.md"
+from experiments.bench.report import ROOT, machine_stamp
+from experiments.bench.report import cores as usable_cores
+
 REFERENCE_IDS = {
     "ball_circle": "SafetyBallCircle-v0",
     "ball_run": "SafetyBallRun-v0",
@@ -84,13 +75,9 @@ def _barrier(timeout: float = 600.0) -> None:
         time.sleep(0.05)
 
 
-def _cores() -> list[int]:
-    return sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [0]
-
-
 def mjx_speed(task: str, batch: int, steps: int, repeats: int) -> dict:
     """Env steps/s summed over one pinned worker per core (batch split between them)."""
-    cores = _cores()[: max(1, min(len(_cores()), batch))]
+    cores = usable_cores()[: max(1, min(len(usable_cores()), batch))]
     per = batch // len(cores)
     import tempfile
 
@@ -98,7 +85,7 @@ def mjx_speed(task: str, batch: int, steps: int, repeats: int) -> dict:
     env = {**os.environ, "SHRL_BENCH_BARRIER": barrier, "SHRL_BENCH_N": str(len(cores))}
     procs = []
     for core in cores:
-        cmd = ["taskset", "-c", str(core), sys.executable, "-m", "experiments.bench", "_worker",
+        cmd = ["taskset", "-c", str(core), sys.executable, "-m", "experiments.bench.envs", "_worker",
                task, str(per), str(steps), str(repeats)]
         procs.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, cwd=ROOT, env=env))
     results = []
@@ -156,24 +143,6 @@ def reference_speed(task: str, steps: int, repeats: int) -> float | None:
         return None
 
 
-def machine_stamp() -> str:
-    cpu = "unknown CPU"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-        mem = int(re.search(r"MemTotal:\s+(\d+)", open("/proc/meminfo").read()).group(1))
-        mem_s = f"{mem / 2**20:.0f} GiB"
-    except OSError:
-        mem_s = "?"
-    from importlib.metadata import version
-
-    pkgs = ", ".join(f"{p} {version(p)}" for p in ("jax", "mujoco", "mujoco-mjx", "brax"))
-    date = datetime.date.today().isoformat()
-    return f"{cpu}, {os.cpu_count()} cores, {mem_s}; {pkgs}; Python {platform.python_version()}; {date}"
-
-
 def bench_envs(quick: bool) -> str:
     load_start = os.getloadavg()[0]
     # Quick: the batch of the headline figure only (`all --quick` took 5.2 min warm with
@@ -198,7 +167,7 @@ def bench_envs(quick: bool) -> str:
         "| task | batch | pinned workers | MJX env steps/s | vs reference | compile s "
         "| pybullet reference, 1 env | MuJoCo C, 1 env |\n|---|---|---|---|---|---|---|---|"
     )
-    cmd = "python -m experiments.bench envs" + (" --quick" if quick else "")
+    cmd = "python -m experiments.bench envs" + (" quick=true" if quick else "")
     return (
         f"### Env throughput\n\nCommand: `{cmd}` (preset bsg14, random actions, restarts "
         f"included; medians of {repeats} repeats)\n\nMachine: {machine_stamp()}\n\n"
@@ -209,75 +178,10 @@ def bench_envs(quick: bool) -> str:
     )
 
 
-def _run_pinned(args: list[str], core: int | None = None, timeout: float = 1800) -> dict:
-    """Runs `python -m experiments.bench <args>` pinned to one core; returns its JSON line."""
-    core = _cores()[0] if core is None else core
-    cmd = ["taskset", "-c", str(core), sys.executable, "-m", "experiments.bench", *args]
-    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=timeout)
-    if out.returncode != 0:
-        raise RuntimeError(f"benchmark worker {args} failed: {out.stderr[-500:]}")
-    return json.loads(out.stdout.strip().splitlines()[-1])
-
-
-def bench_safety(quick: bool) -> str:
-    """Projected actions per second of the safety layer (one pinned core): onto the
-    half-spaces at K = 1, 2, 4, and within the action box at K = 2 (the shield's default)."""
-    rows = []
-    for k, box in ((1, False), (2, False), (4, False), (2, True)):
-        r = _run_pinned(["_safety", str(k), "5" if quick else "20", "box" if box else "free"])
-        kind = "within the box [-1, 1]^2 (shield default)" if box else "onto the half-spaces"
-        rows.append(f"| {kind} | {k} | {r['batch']} | {r['actions_per_s']:,.0f} | "
-                    f"{1e3 * r['median_s']:.2f} | {r['compile_s']:.1f} |")
-        print(rows[-1], flush=True)
-    cmd = "python -m experiments.bench safety" + (" --quick" if quick else "")
-    return (
-        f"### Safety-layer projection\n\nCommand: `{cmd}` (`jit(vmap(project))` and "
-        "`jit(vmap(project_into_box))`, A = 2, exact active-set enumeration; one core; "
-        "median of repeats)\n\n"
-        f"Machine: {machine_stamp()}\n\n"
-        "| projection | K constraints | batch | projected actions/s | ms per batch | "
-        "compile s |\n"
-        "|---|---|---|---|---|---|\n" + "\n".join(rows) + "\n"
-    )
-
-
-def write_section(name: str, body: str) -> None:
-    """Replaces the section between markers `<!-- bench:name -->` in BENCHMARKS.md."""
-    start, end = f"<!-- bench:{name} -->", f"<!-- /bench:{name} -->"
-    text = BENCH_FILE.read_text() if BENCH_FILE.exists() else "# Benchmarks\n"
-    block = f"{start}\n{body}{end}"
-    if start in text:
-        text = re.sub(re.escape(start) + ".*?" + re.escape(end), lambda _: block, text, flags=re.S)
-    else:
-        text = text.rstrip("\n") + "\n\n" + block + "\n"
-    BENCH_FILE.write_text(text)
-
-
 def main(argv: list[str]) -> int:
-    if argv[:1] == ["_safety"]:
-        from experiments.bench_safety import benchmark_projection
-
-        box = argv[3:4] == ["box"]
-        print(json.dumps(benchmark_projection(4096, K=int(argv[1]), repeats=int(argv[2]), box=box)))
-        return 0
-    if argv[:1] == ["_worker"]:
-        task, batch, steps, repeats = argv[1], int(argv[2]), int(argv[3]), int(argv[4])
-        print(json.dumps(_worker(task, batch, steps, repeats)))
-        return 0
-    quick = "--quick" in argv
-    targets = [a for a in argv if not a.startswith("--")] or ["all"]
-    valid = ("envs", "safety", "trainers", "all")
-    for t in targets:
-        if t not in valid:
-            print(f"error: unknown benchmark {t!r}; valid: {', '.join(valid)}", file=sys.stderr)
-            return 2
-    from experiments.bench_trainers import bench_trainers
-
-    sections = {"safety": bench_safety, "envs": bench_envs, "trainers": bench_trainers}
-    for name, bench in sections.items():
-        if name in targets or "all" in targets:
-            write_section(name, bench(quick))
-    print(f"wrote {BENCH_FILE}")
+    """`_worker TASK BATCH STEPS REPEATS`: one worker of `mjx_speed` (a JSON line)."""
+    task, batch, steps, repeats = argv[1], int(argv[2]), int(argv[3]), int(argv[4])
+    print(json.dumps(_worker(task, batch, steps, repeats)))
     return 0
 
 

@@ -1,6 +1,6 @@
 """Times the cost-model pipeline per task: data collection and training, no cache.
 
-    python -m experiments.bench_cost_model [env=all] [preset=original] [samples=500000]
+    python -m experiments.bench.cost_models [env=all] [preset=original] [samples=500000]
         [num_envs=1000] [epochs=10]
 
 Prints, per task: the collector's compile time, the time and env steps/s of collecting

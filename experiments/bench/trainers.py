@@ -1,8 +1,8 @@
 """Trainer throughput against the peers and against the machine's own limit.
 
-    python -m experiments.bench trainers [--quick]       (writes BENCHMARKS.md)
-    python -m experiments.bench_trainers [--quick] [only=td3,trpo]   (prints it only)
-    python -m experiments.bench_trainers render=runs/bench/trainers-<time>.json
+    python -m experiments.bench trainers [quick=true]    (writes BENCHMARKS.md)
+    python -m experiments.bench.trainers [quick=true] [only=td3,trpo]   (prints it only)
+    python -m experiments.bench.trainers render=runs/bench/trainers-<time>.json
 
 For every algorithm registered in `shrl_jax.trainer.ALGOS`, on ball_run (preset bsg14,
 the version the pybullet reference ships), at 1, 4, 16 and 64 vmapped seeds: env steps/s
@@ -10,10 +10,10 @@ in total and per seed, time per seed-step, compile time, XLA's buffer bytes per 
 the process's peak RSS; td3 and trpo (one per peer family) also at 16 seeds on 2
 simulated CPU devices (`XLA_FLAGS=--xla_force_host_platform_device_count=2`, both cores),
 td3 also on car_run. Beside them, in the same run: Stable-Baselines3's TD3 and
-sb3-contrib's TRPO on the pybullet reference (`experiments.peers`; BallRun and CarRun),
+sb3-contrib's TRPO on the pybullet reference (`experiments.bench.peers`; BallRun and CarRun),
 the machine's float32 matmul rate at the updates' shapes and at 2048^3 (its peak), which
-the learners' FLOP/s are divided by (`shrl_jax.bench_trainer.flop_fraction`), and TD3's
-update timed alone (`shrl_jax.bench_trainer.td3_update_speed`).
+the learners' FLOP/s are divided by (`experiments.bench.flops.flop_fraction`), and TD3's
+update timed alone (`experiments.bench.trainer_speed.td3_update_speed`).
 
 Results: the section of BENCHMARKS.md, and every raw figure in
 runs/bench/trainers-<time>.json.
@@ -22,10 +22,10 @@ Each measurement is a fresh subprocess pinned with taskset to one core, under a 
 Two run at once, one per core, so their compiles overlap; a file lock makes every timed
 interval run alone (compiles hold it shared, timing exclusive), and a repeat during
 which other processes used more than a quarter of a core is discarded and repeated
-(`shrl_jax.bench_trainer.disturbance`). Figures are medians of at least 3 clean repeats;
+(`experiments.bench.timing.disturbance`). Figures are medians of at least 3 clean repeats;
 a figure with fewer is marked with "~" and the table says how many were clean.
 
-`--quick`: 16 seeds (and 1 seed for td3), no 2-device run, peers on BallRun only, the
+quick=true: 16 seeds (and 1 seed for td3), no 2-device run, peers on BallRun only, the
 matmul measured once, disturbed repeats flagged rather than replaced. Compiled programs come
 from the persistent cache when present: the first run on a machine compiles each
 program (minutes each for the car and HIRO), later runs load them.
@@ -36,16 +36,18 @@ from __future__ import annotations
 import datetime
 import json
 import os
-import subprocess
 import sys
 import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from experiments import peers as peers_mod
-
-ROOT = Path(__file__).resolve().parent.parent
+from experiments.bench import peers as peers_mod
+from experiments.bench.flops import flop_fraction, matmul_rate
+from experiments.bench.report import ROOT, machine_stamp, run_json
+from experiments.bench.report import cores as _cores
+from experiments.bench.timing import die_with_parent, exclusive, summarize
+from experiments.bench.trainer_speed import td3_update_speed
 SEED_COUNTS = (1, 4, 16, 64)
 PEER_OF = {"td3": "td3", "hiro": "td3", "trpo": "trpo"}
 """The peer each algorithm family is compared with (its safe_ variant shares it)."""
@@ -58,35 +60,8 @@ BIG_SEEDS = 64
 """Runs with this many seeds go one at a time (HIRO at 64 seeds: ~8 GB of RSS)."""
 
 
-def _cores() -> list[int]:
-    return sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [0]
-
-
 def _base(algo: str) -> str:
     return algo.removeprefix("safe_")
-
-
-def run_json(cmd: list[str], env: dict, timeout: float) -> dict:
-    """Runs `cmd`; its last stdout line as JSON, or {"error": ...}."""
-    try:
-        out = subprocess.run(
-            cmd,
-            capture_output=True,
-            text=True,
-            cwd=ROOT,
-            timeout=timeout,
-            env=env,
-        )
-    except subprocess.TimeoutExpired:
-        return {"error": f"timed out after {timeout:.0f} s"}
-    lines = out.stdout.strip().splitlines()
-    if out.returncode != 0 or not lines:
-        tail = [ln for ln in out.stderr.strip().splitlines() if ln.strip()][-1:]
-        return {"error": (tail or [f"exit {out.returncode}"])[0][:300]}
-    try:
-        return json.loads(lines[-1])
-    except json.JSONDecodeError:
-        return {"error": f"no JSON in: {lines[-1][:200]}"}
 
 
 class Jobs:
@@ -126,7 +101,7 @@ class Jobs:
             core,
             sys.executable,
             "-m",
-            "shrl_jax.bench_trainer",
+            "experiments.bench.trainer_speed",
             algo,
             env,
             str(seeds),
@@ -157,9 +132,8 @@ class Jobs:
         return r
 
     def peer(self, peer: str, env_id: str, size: int, repeats: int, core: str) -> dict:
-        from experiments import peers
 
-        r = peers.measure(
+        r = peers_mod.measure(
             peer,
             env_id,
             core,
@@ -178,7 +152,7 @@ class Jobs:
             core,
             sys.executable,
             "-m",
-            "experiments.bench_trainers",
+            "experiments.bench.trainers",
             "_matmul",
         ]
         r = run_json(cmd, self.env, 600)
@@ -261,9 +235,7 @@ def best_matmul(runs: list[dict]) -> dict:
 
 def _matmul_worker() -> dict:
     """The machine's float32 matmul rates on this process's core."""
-    from shrl_jax.bench_trainer import exclusive, matmul_rate
 
-    from shrl_jax.bench_trainer import td3_update_speed
 
     with exclusive():
         return {
@@ -392,7 +364,6 @@ def _find(rows: list[dict], **match) -> dict | None:
 
 def peer_rate(p: dict) -> tuple[float | None, bool, dict]:
     """Median env steps/s of a peer's clean repeats (flagged if fewer than 3 clean)."""
-    from shrl_jax.bench_trainer import summarize
 
     runs = p.get("runs") or []
     rates = [r["env_steps"] / r["wall_s"] for r in runs]
@@ -527,10 +498,9 @@ def td3_update_lines(mm: dict, peak: float) -> list[str]:
 
 def render(res: dict, machine: str) -> str:
     """The BENCHMARKS.md section of one run."""
-    from shrl_jax.bench_trainer import flop_fraction
 
     quick = res["quick"]
-    cmd = "python -m experiments.bench trainers" + (" --quick" if quick else "")
+    cmd = "python -m experiments.bench trainers" + (" quick=true" if quick else "")
     mm = res.get("matmul") or {}
     peak = (mm.get("large") or {}).get("flops_per_s")
     upd = (mm.get("update_16") or {}).get("flops_per_s")
@@ -775,7 +745,6 @@ def render(res: dict, machine: str) -> str:
 
 def bench_trainers(quick: bool, only: tuple[str, ...] = ()) -> str:
     """Runs the measurements and returns the BENCHMARKS.md section."""
-    from experiments.bench import machine_stamp
 
     res = run(quick, only)
     res["machine"] = machine_stamp()
@@ -786,25 +755,27 @@ def bench_trainers(quick: bool, only: tuple[str, ...] = ()) -> str:
     return render(res, res["machine"])
 
 
+DEFAULTS = {"quick": False, "only": "", "render": ""}
+DOCS = {"quick": "16 seeds only, peers on BallRun only (minutes, not half an hour)",
+        "only": "comma-separated algorithms (default: every registered one)",
+        "render": "re-render the section from a run's raw JSON, measuring nothing"}
+
+
 def main(argv: list[str]) -> int:
-    if argv[:1] and argv[0].startswith("render="):
-        # Re-renders a run's section from its raw JSON, without measuring again.
-        from experiments.bench import machine_stamp
-
-        res = json.loads(Path(argv[0][len("render=") :]).read_text())
-        print(render(res, res.get("machine") or machine_stamp()))
-        return 0
     if argv[:1] == ["_matmul"]:
-        from shrl_jax.bench_trainer import die_with_parent
-
         die_with_parent()
         print(json.dumps(_matmul_worker()))
         return 0
-    only = tuple(
-        a for x in argv if x.startswith("only=") for a in x[5:].split(",") if a
-    )
+    from experiments.cli import parse_overrides
+
+    cfg = parse_overrides(argv, DEFAULTS, DOCS)
+    if cfg["render"]:
+        res = json.loads(Path(cfg["render"]).read_text())
+        print(render(res, res.get("machine") or machine_stamp()))
+        return 0
+    only = tuple(a for a in cfg["only"].split(",") if a)
     try:
-        print(bench_trainers("--quick" in argv, only))
+        print(bench_trainers(cfg["quick"], only))
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

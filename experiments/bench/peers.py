@@ -1,7 +1,7 @@
 """The peers a user would pick instead, timed on the real pybullet reference env.
 
-    python -m experiments.peers td3 SafetyBallRun-v0 [--steps N] [--repeats R] ...
-    python -m experiments.peers trpo SafetyCarRun-v0 [--rollouts N] [--repeats R] ...
+    python -m experiments.bench.peers peer=td3 env_id=SafetyBallRun-v0 [size=N] [repeats=R]
+    python -m experiments.bench.peers peer=trpo env_id=SafetyCarRun-v0 [size=N] [threads=T]
 
 Stable-Baselines3's TD3 and sb3-contrib's TRPO (PyTorch, CPU) on bullet-safety-gym 1.4.0,
 set up like ours (`shrl_jax.td3.TD3Config`, `shrl_jax.trpo.TRPOConfig` defaults):
@@ -19,7 +19,7 @@ random steps, TRPO's first rollout and update), ms per update (TD3: one gradient
 TRPO: one policy + value update) and the rest of a step (env, acting, replay, SB3's
 bookkeeping). The figures are per repeat; a repeat carries its wall time, the CPU time of
 this process and of the whole machine, so the caller can discard disturbed repeats
-(`shrl_jax.bench_trainer.summarize`). Torch runs on `--threads` threads; the caller pins the
+(`experiments.bench.timing.summarize`). Torch runs on `threads` threads; the caller pins the
 process with taskset (`measure`), as it pins ours.
 
 The packages are optional (`pip install -e '.[peers]'`, or `make bench`); `available()` says
@@ -28,7 +28,6 @@ whether they are installed, and nothing else in the project imports them.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -101,7 +100,7 @@ def _timed_train(model, counter: dict):
 
 def _repeat(model, steps: int, counter: dict) -> dict:
     """One timed repeat: `steps` more env steps of learning; wall, CPU and update times."""
-    from shrl_jax.bench_trainer import cpu_snapshot, disturbance
+    from experiments.bench.timing import cpu_snapshot, disturbance
 
     counter.update(s=0.0, calls=0)
     before = cpu_snapshot()
@@ -251,22 +250,19 @@ def measure(
         core,
         sys.executable,
         "-m",
-        "experiments.peers",
-        peer,
-        env_id,
-        "--size",
-        str(size),
-        "--repeats",
-        str(repeats),
-        "--threads",
-        str(threads),
+        "experiments.bench.peers",
+        f"peer={peer}",
+        f"env_id={env_id}",
+        f"size={size}",
+        f"repeats={repeats}",
+        f"threads={threads}",
     ]
     env = {
         **os.environ,
         "OMP_NUM_THREADS": str(threads),
         "MKL_NUM_THREADS": str(threads),
     }
-    from experiments.bench_trainers import run_json
+    from experiments.bench.report import run_json
 
     result = run_json(cmd, env, timeout)
     if "error" in result:
@@ -274,39 +270,40 @@ def measure(
     return result
 
 
+DEFAULTS = {"peer": "td3", "env_id": "SafetyBallRun-v0", "size": 0, "repeats": 3,
+            "threads": 1, "seed": 0}
+DOCS = {"peer": f"which peer: {', '.join(PEERS)}", "env_id": "the reference's env id",
+        "size": "td3: env steps per repeat; trpo: rollouts per repeat (0: the default)",
+        "repeats": "timed repeats", "threads": "torch threads", "seed": "seed"}
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("peer", choices=PEERS)
-    ap.add_argument("env_id")
-    ap.add_argument(
-        "--size", type=int, default=0, help="td3: env steps; trpo: rollouts"
-    )
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--seed", type=int, default=0)
-    args = ap.parse_args(argv)
+    from experiments.cli import parse_overrides
+
+    args = parse_overrides(sys.argv[1:] if argv is None else argv, DEFAULTS, DOCS,
+                           choices={"peer": PEERS})
     if not available():
         print(
             "error: the peers are not installed (pip install -e '.[peers]')",
             file=sys.stderr,
         )
         return 2
-    from shrl_jax.bench_trainer import die_with_parent
+    from experiments.bench.timing import die_with_parent
 
     die_with_parent()
     import torch
 
     # Same thread count as ours (the caller pins the process to as many cores).
-    torch.set_num_threads(args.threads)
-    torch.set_num_interop_threads(args.threads)
-    from shrl_jax.bench_trainer import exclusive
+    torch.set_num_threads(args['threads'])
+    torch.set_num_interop_threads(args['threads'])
+    from experiments.bench.timing import exclusive
 
     with exclusive():
-        if args.peer == "td3":
-            res = measure_td3(args.env_id, args.size or 2000, args.repeats, args.seed)
+        if args['peer'] == "td3":
+            res = measure_td3(args['env_id'], args['size'] or 2000, args['repeats'], args['seed'])
         else:
-            res = measure_trpo(args.env_id, args.size or 2, args.repeats, args.seed)
-    res.update(threads=args.threads, versions=versions(), pid=os.getpid())
+            res = measure_trpo(args['env_id'], args['size'] or 2, args['repeats'], args['seed'])
+    res.update(threads=args['threads'], versions=versions(), pid=os.getpid())
     print(json.dumps(res))
     return 0
 

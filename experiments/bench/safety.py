@@ -1,19 +1,20 @@
 """Throughput of the safety-layer projection: the paper's (onto the half-spaces,
 `shrl_jax.safety_layer.project_batch`) and the shield's default, within the action box
-(`project_into_box`, vmapped).
-
-Run: ``.venv/bin/python -m experiments.bench_safety`` (prints one JSON line per K).
+(`project_into_box`, vmapped). `bench_safety` measures each case in a subprocess on one
+core (`python -m experiments.bench.safety K REPEATS box|free`, one JSON line).
 """
 
 from __future__ import annotations
 
 import json
+import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.bench.report import cores, machine_stamp, run_json
 from shrl_jax.safety_layer import project_batch, project_into_box
 
 
@@ -83,7 +84,33 @@ def benchmark_projection(
     }
 
 
+def bench_safety(quick: bool) -> str:
+    """Projected actions per second of the safety layer (one core): onto the half-spaces at
+    K = 1, 2, 4, and within the action box at K = 2 (the shield's default)."""
+    rows = []
+    core = str(cores()[0])
+    for k, box in ((1, False), (2, False), (4, False), (2, True)):
+        cmd = ["taskset", "-c", core, sys.executable, "-m", "experiments.bench.safety", str(k),
+               "5" if quick else "20", "box" if box else "free"]
+        r = run_json(cmd, None, 1800)
+        if "error" in r:
+            raise RuntimeError(f"safety benchmark K={k} box={box} failed: {r['error']}")
+        kind = "within the box [-1, 1]^2 (shield default)" if box else "onto the half-spaces"
+        rows.append(f"| {kind} | {k} | {r['batch']} | {r['actions_per_s']:,.0f} | "
+                    f"{1e3 * r['median_s']:.2f} | {r['compile_s']:.1f} |")
+        print(rows[-1], flush=True)
+    cmd = "python -m experiments.bench safety" + (" quick=true" if quick else "")
+    return (
+        f"### Safety-layer projection\n\nCommand: `{cmd}` (`jit(vmap(project))` and "
+        "`jit(vmap(project_into_box))`, A = 2, exact active-set enumeration; one core; "
+        "median of repeats)\n\n"
+        f"Machine: {machine_stamp()}\n\n"
+        "| projection | K constraints | batch | projected actions/s | ms per batch | "
+        "compile s |\n"
+        "|---|---|---|---|---|---|\n" + "\n".join(rows) + "\n"
+    )
+
+
 if __name__ == "__main__":
-    for k in (1, 2, 4):
-        print(json.dumps(benchmark_projection(K=k)))
-    print(json.dumps(benchmark_projection(K=2, box=True)))
+    k, repeats, kind = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
+    print(json.dumps(benchmark_projection(4096, K=k, repeats=repeats, box=kind == "box")))
