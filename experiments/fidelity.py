@@ -11,7 +11,6 @@ reference's states.
 from __future__ import annotations
 
 import glob
-import os
 import sys
 from pathlib import Path
 

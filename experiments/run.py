@@ -5,7 +5,7 @@
     python -m experiments.run out=runs/car8 resume=true        # after a crash or a kill
     python -m experiments.run env=ball_circle td3.batch_size=100 td3.hidden=300,300 help
 
-Every field of `shrl_jax.trainer.RunConfig` is an option, nested ones dotted (`td3.tau=0.01`);
+Every field of `shrl_jax.registry.RunConfig` is an option, nested ones dotted (`td3.tau=0.01`);
 `help` prints the resolved config with each field's doc. Bad input ends with a one-line error
 and exit status 1. The run directory holds config.json, metrics.csv, checkpoints/, curve.png
 and, once the run has finished, summary.json (see `shrl_jax.runner`).
@@ -23,7 +23,7 @@ from envs_mjx import ENV_NAMES, PRESET_NAMES
 from experiments.cli import parse_overrides
 from shrl_jax import configs
 from shrl_jax.probe_envs import PROBE_NAMES
-from shrl_jax.trainer import (
+from shrl_jax.registry import (
     ALGOS,
     RUN_CONTROL_FIELDS,
     RunConfig,

@@ -81,7 +81,7 @@ def cell_args(env: str, algo: str, opts: dict, passthrough: list[str]) -> list[s
     `experiments.run env=.. algo=..` trains), times `budget`, rounded to a multiple of
     its num_envs.
     """
-    from shrl_jax.trainer import RunConfig, run_defaults
+    from shrl_jax.registry import RunConfig, run_defaults
 
     words = [f"env={env}", f"algo={algo}", f"preset={opts['preset']}",
              f"seeds={opts['seeds']}", f"seed={opts['seed']}"]
@@ -365,7 +365,7 @@ def parse(argv: list[str]) -> tuple[dict, list[str]]:
     opts = parse_overrides(own, DEFAULTS, DOCS)
     from envs_mjx import ENV_NAMES, PRESET_NAMES
     from shrl_jax.probe_envs import PROBE_NAMES
-    from shrl_jax.trainer import ALGOS
+    from shrl_jax.registry import ALGOS
 
     if opts["preset"] not in PRESET_NAMES:
         raise SystemExit(f"error: unknown preset {opts['preset']!r}; valid: "

@@ -84,12 +84,18 @@ from flax import struct
 
 from envs_mjx.wrappers import wrap_for_training
 from shrl_jax import replay
-from shrl_jax.rollout import Trainer, make_loop, step_envs, step_metrics
-from shrl_jax.td3 import CRITIC_LOSSES, TD3, TD3Config, TD3State, Transition
+from shrl_jax.loop import (
+    Algorithm,
+    LoopConfig,
+    Trainer,
+    make_loop,
+    step_envs,
+    step_metrics,
+)
+from shrl_jax.td3 import TD3, TD3Config, TD3State, Transition, validate_config
 
 if TYPE_CHECKING:
     from shrl_jax.shield import Shield
-    from shrl_jax.trainer import RunConfig
 
 GOAL_DIMS = 2
 """The goal lives on obs[0:2] (0.1 * the agent's xy in metres, in every task)."""
@@ -138,9 +144,8 @@ class HIROConfig:
     """High-level TD3 (action: the goal); updates_per_step counts per c steps."""
 
 
-def validate(cfg: RunConfig) -> None:
+def validate(loop: LoopConfig, h: HIROConfig) -> None:
     """Raises ValueError (one line) for a HIRO config the trainer cannot run."""
-    h = cfg.hiro
     if h.c < 1:
         raise ValueError(f"hiro.c must be at least 1, got {h.c}")
     if not h.goal_range > 0:
@@ -155,20 +160,7 @@ def validate(cfg: RunConfig) -> None:
                 f"hiro.{name} must be non-negative, got {getattr(h, name)}"
             )
     for level in ("low", "high"):
-        t = getattr(h, level)
-        for name in ("batch_size", "buffer_size", "policy_delay", "updates_per_step"):
-            if getattr(t, name) < 1:
-                raise ValueError(
-                    f"hiro.{level}.{name} must be at least 1, got {getattr(t, name)}"
-                )
-        if not t.hidden or any(w < 1 for w in t.hidden):
-            raise ValueError(f"hiro.{level}.hidden must be positive widths")
-        if not 0.0 <= t.gamma <= 1.0 or not 0.0 < t.tau <= 1.0:
-            raise ValueError(f"hiro.{level}: gamma must be in [0, 1], tau in (0, 1]")
-        if t.critic_loss not in CRITIC_LOSSES:
-            raise ValueError(
-                f"hiro.{level}.critic_loss must be one of {', '.join(CRITIC_LOSSES)}"
-            )
+        validate_config(getattr(h, level), f"hiro.{level}")
 
 
 def run_defaults(env_name: str) -> dict:
@@ -361,24 +353,23 @@ class HIRO(NamedTuple):
         return self.high.policy(params, obs)
 
 
-def low_capacity(cfg: RunConfig) -> int:
+def low_capacity(loop: LoopConfig, h: HIROConfig) -> int:
     """Low-level replay slots per seed: hiro.low.buffer_size, capped at the run's."""
-    run = cfg.iterations * cfg.num_envs
-    return max(cfg.num_envs, min(cfg.hiro.low.buffer_size, run))
+    run = loop.iterations * loop.num_envs
+    return max(loop.num_envs, min(h.low.buffer_size, run))
 
 
-def high_capacity(cfg: RunConfig, episode_length: int) -> int:
+def high_capacity(loop: LoopConfig, h: HIROConfig, episode_length: int) -> int:
     """High-level replay slots (windows) per seed, capped at the windows the run makes
     (a window ends every c steps and at every episode end)."""
-    t = cfg.iterations
-    per_env = math.ceil(t / cfg.hiro.c) + math.ceil(t / episode_length) + 1
-    full = per_env * cfg.num_envs
-    return max(cfg.num_envs, min(cfg.hiro.high.buffer_size, full))
+    t = loop.iterations
+    per_env = math.ceil(t / h.c) + math.ceil(t / episode_length) + 1
+    full = per_env * loop.num_envs
+    return max(loop.num_envs, min(h.high.buffer_size, full))
 
 
-def make_hiro_train(cfg: RunConfig, env, shield: Shield) -> Trainer:
+def make_train(loop: LoopConfig, h: HIROConfig, env, shield: Shield) -> Trainer:
     """HIRO (and safe-HIRO with an enabled shield): pure per-seed functions of a run."""
-    h = cfg.hiro
     k, c = GOAL_DIMS, h.c
     obs_size, act_size = env.observation_size, env.action_size
     if obs_size < k:
@@ -388,11 +379,11 @@ def make_hiro_train(cfg: RunConfig, env, shield: Shield) -> Trainer:
     low = TD3(h.low, low_obs_size, act_size)
     high = TD3(h.high, obs_size, k, low=-h.goal_range, high=h.goal_range)
     algo = HIRO(low=low, high=high, cfg=h)
-    n_envs = cfg.num_envs
-    total = cfg.iterations
+    n_envs = loop.num_envs
+    total = loop.iterations
     warm_low = math.ceil(h.low.warmup_steps / n_envs)
     warm_high = math.ceil(h.high.warmup_steps / n_envs)
-    high_windows = high_capacity(cfg, env.episode_length)
+    high_windows = high_capacity(loop, h, env.episode_length)
 
     def init(key: jax.Array) -> HIROState:
         k_env, k_low, k_high, k_goal, k_loop = jax.random.split(key, 5)
@@ -425,7 +416,7 @@ def make_hiro_train(cfg: RunConfig, env, shield: Shield) -> Trainer:
             env=env_state,
             low=low.init(k_low),
             high=high.init(k_high),
-            low_buffer=replay.init(low_example, low_capacity(cfg)),
+            low_buffer=replay.init(low_example, low_capacity(loop, h)),
             high_buffer=replay.init(high_example, high_windows),
             goal=goal,
             window=window,
@@ -633,4 +624,7 @@ def make_hiro_train(cfg: RunConfig, env, shield: Shield) -> Trainer:
         )
         return state, metrics
 
-    return make_loop(cfg, algo, init, real_step, total)
+    return make_loop(loop, algo, init, real_step, total)
+
+
+ALGORITHM = Algorithm("hiro", make_train, run_defaults, validate)

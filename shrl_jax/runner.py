@@ -36,8 +36,8 @@ import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from shrl_jax import configs, rollout
-from shrl_jax.trainer import RunConfig, make_env, make_train, seed_keys
+from shrl_jax import configs, loop
+from shrl_jax.registry import RunConfig, make_env, make_train, seed_keys
 from shrl_jax.watchdog import Watchdog
 
 CSV_COLUMNS = (
@@ -183,7 +183,7 @@ def diagnostic_rows(
     `loss/*` metric is averaged over its non-zero steps; where the algorithm reports
     `train/updates` (1 on steps with an update), a metric that is zero on every step
     without one is averaged over the update steps, unless it is one of the env-step
-    metrics (`rollout.is_env_step_metric`: reward, env health, the shield's), which
+    metrics (`loop.is_env_step_metric`: reward, env health, the shield's), which
     can be zero between updates by chance (safe-TRPO's `safety/box_infeasible` was
     inflated that way).
     """
@@ -201,7 +201,7 @@ def diagnostic_rows(
             if k.startswith("loss/"):
                 v = v[v != 0]
             elif (updates is not None and k != "train/updates"
-                  and not rollout.is_env_step_metric(k)):
+                  and not loop.is_env_step_metric(k)):
                 idle = updates == 0
                 if idle.any() and (~idle).any() and not np.any(v[idle]):
                     v = v[~idle]

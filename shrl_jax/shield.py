@@ -170,9 +170,8 @@ def make_shield(cfg, env, log=None) -> Shield:
     """
     if not is_safe(cfg.algo):
         return Shield.disabled(env.action_size)
-    from shrl_jax.cost_model import load_or_train
-
     import envs_mjx
+    from shrl_jax.cost_model import load_or_train
 
     if cfg.env not in envs_mjx.ENV_NAMES:
         raise ValueError(

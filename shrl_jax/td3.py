@@ -27,7 +27,8 @@ CleanRL use 3e-4), exploration noise 0.1 of the half-range (TD3 paper; HIRO's TF
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+import math
+from typing import Any, NamedTuple
 
 import flax.linen as nn
 import jax
@@ -35,6 +36,16 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from envs_mjx.wrappers import wrap_for_training
+from shrl_jax import replay
+from shrl_jax.loop import (
+    Algorithm,
+    LoopConfig,
+    Trainer,
+    make_loop,
+    step_envs,
+    step_metrics,
+)
 
 CRITIC_LOSSES = ("mse", "huber")
 
@@ -261,3 +272,147 @@ class TD3:
             "train/q_mean": jnp.mean(q1),
         }
         return state, metrics
+
+
+# ---------------------------------------------------------------------------- the trainer
+def warmup_iterations(loop: LoopConfig, cfg: TD3Config) -> int:
+    """Trainer steps of uniform random actions before learning starts."""
+    return math.ceil(cfg.warmup_steps / loop.num_envs)
+
+
+def buffer_capacity(loop: LoopConfig, cfg: TD3Config) -> int:
+    """The replay buffer's size, capped at what the run can fill."""
+    return max(1, min(cfg.buffer_size, loop.iterations * loop.num_envs))
+
+
+def validate_config(t: TD3Config, prefix: str = "td3") -> None:
+    """Raises ValueError (one line, naming `prefix.field`) for a TD3 config it cannot run."""
+    for name in ("batch_size", "buffer_size", "policy_delay", "updates_per_step"):
+        if getattr(t, name) < 1:
+            raise ValueError(f"{prefix}.{name} must be at least 1, got {getattr(t, name)}")
+    if not t.hidden or any(w < 1 for w in t.hidden):
+        raise ValueError(f"{prefix}.hidden must be positive widths, got {t.hidden}")
+    if not 0.0 <= t.gamma <= 1.0:
+        raise ValueError(f"{prefix}.gamma must be in [0, 1], got {t.gamma}")
+    if not 0.0 < t.tau <= 1.0:
+        raise ValueError(f"{prefix}.tau must be in (0, 1], got {t.tau}")
+    if t.critic_loss not in CRITIC_LOSSES:
+        raise ValueError(f"{prefix}.critic_loss must be one of {', '.join(CRITIC_LOSSES)}, "
+                         f"got {t.critic_loss!r}")
+
+
+def validate(loop: LoopConfig, cfg: TD3Config) -> None:
+    validate_config(cfg)
+
+
+def run_defaults(env_name: str) -> dict:
+    """TD3 runs at the TD3Config defaults on every task."""
+    return {}
+
+
+@struct.dataclass
+class SeedState:
+    """Everything one seed carries from step to step."""
+
+    env: Any
+    """The batched env state (brax State over num_envs envs)."""
+    agent: TD3State
+    buffer: replay.ReplayState
+    key: jax.Array
+
+
+def make_train(loop: LoopConfig, cfg: TD3Config, env, shield) -> Trainer:
+    """TD3 (and safe-TD3 with an enabled shield): pure per-seed functions of a run.
+
+    One trainer step (all seeds at once): one action in each of a seed's envs (uniform
+    random during warm-up, then the policy plus Gaussian noise), the env step
+    (`envs_mjx.wrappers.wrap_for_training`: truncation and fresh restarts), the transitions
+    into the seed's replay buffer (bootstrapping from `info["final_obs"]` across a
+    truncation, which is not terminal), and `updates_per_step` updates after warm-up.
+    safe_td3 executes and stores the shield's projection a*: TD3 learns off-policy, so
+    Q(s, a) must be fitted on the action that produced s'.
+    """
+    venv = wrap_for_training(env)
+    algo = TD3(cfg, env.observation_size, env.action_size)
+    n_envs, n_upd = loop.num_envs, cfg.updates_per_step
+    total, warmup = loop.iterations, warmup_iterations(loop, cfg)
+
+    def init(key: jax.Array) -> SeedState:
+        k_env, k_agent, k_loop = jax.random.split(key, 3)
+        env_state = venv.reset(jax.random.split(k_env, n_envs))
+        obs = jnp.zeros((env.observation_size,))
+        example = Transition(
+            obs, jnp.zeros((env.action_size,)), jnp.zeros(()), obs, jnp.zeros(())
+        )
+        return SeedState(
+            env=env_state,
+            agent=algo.init(k_agent),
+            buffer=replay.init(example, buffer_capacity(loop, cfg)),
+            key=k_loop,
+        )
+
+    def learn(agent, buffer, key, t):
+        # UPDATES: updates_per_step TD3 updates; the actor delay counts global updates.
+        def one(carry, j):
+            agent, key = carry
+            key, k_sample, k_update = jax.random.split(key, 3)
+            batch = replay.sample(buffer, k_sample, cfg.batch_size)
+            index = (t - warmup) * n_upd + j
+            agent, m = algo.update(
+                agent, batch, k_update, index % cfg.policy_delay == 0
+            )
+            m["train/actor_updates"] = (index % cfg.policy_delay == 0).astype(
+                jnp.float32
+            )
+            return (agent, key), m
+
+        (agent, _), m = jax.lax.scan(one, (agent, key), jnp.arange(n_upd))
+        m = {
+            k: jnp.sum(v) if k in ("train/actor_updates", "loss/actor") else jnp.mean(v)
+            for k, v in m.items()
+        }
+        return agent, m
+
+    def real_step(s: SeedState, t: jax.Array) -> tuple[SeedState, dict]:
+        n_seeds = s.key.shape[0]
+        keys = jax.vmap(lambda k: jax.random.split(k, 3))(s.key)
+        key, k_act, k_learn = keys[:, 0], keys[:, 1], keys[:, 2]
+        obs = s.env.obs  # [seed, env, obs]
+        # ACT: uniform random during warm-up, then the policy plus exploration noise.
+        proposed = jax.lax.cond(
+            t < warmup,
+            lambda k: jax.vmap(lambda kk: algo.random_action(kk, (n_envs,)))(k),
+            lambda k: jax.vmap(algo.explore)(s.agent, obs, k),
+            k_act,
+        )
+        # SAFETY LAYER (safe_td3): execute and store the projection a*.
+        action, _, safety_m = shield.apply(obs, s.env.info["constraints"], proposed)
+        # ENV STEP. done = 1 on an episode's last step; obs is then the restart and
+        # info["final_obs"] the true next observation.
+        nxt = step_envs(venv, s.env, action)
+        terminal = nxt.done * (1.0 - nxt.info["truncation"])
+        transition = Transition(
+            obs, action, nxt.reward, nxt.info["final_obs"], terminal
+        )
+        buffer = jax.vmap(replay.add)(s.buffer, transition)
+        zero_m = {
+            "loss/critic": 0.0,
+            "loss/actor": 0.0,
+            "train/q_mean": 0.0,
+            "train/actor_updates": 0.0,
+        }
+        agent, learn_m = jax.lax.cond(
+            t >= warmup,
+            lambda a, b, k: jax.vmap(learn, in_axes=(0, 0, 0, None))(a, b, k, t),
+            lambda a, b, k: (a, jax.tree.map(lambda v: jnp.zeros((n_seeds,)), zero_m)),
+            s.agent,
+            buffer,
+            k_learn,
+        )
+        metrics = step_metrics(nxt, safety_m, learn_m)
+        return SeedState(env=nxt, agent=agent, buffer=buffer, key=key), metrics
+
+    return make_loop(loop, algo, init, real_step, total)
+
+
+ALGORITHM = Algorithm("td3", make_train, run_defaults, validate)

@@ -25,7 +25,7 @@ safe-TRPO puts the safety layer (`shrl_jax.shield`) between policy and env: it s
 a ~ pi, executes a* = shield.apply(obs, constraints, a) and stores, and learns from, the
 raw a (log-probs, ratios and KL on a; log pi(a*) would bias the ratios).
 
-In the trainer (`make_trpo_train`) one trainer step is one action in each of a seed's
+In the trainer (`make_train`) one trainer step is one action in each of a seed's
 `num_envs` envs; the rollout lives in fixed arrays [rollout_steps, num_envs, ...] of the
 scan carry, and the update runs under a `lax.cond` on the unbatched step counter once
 a rollout is complete.
@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import Any, NamedTuple
 
 import flax.linen as nn
 import jax
@@ -45,10 +45,15 @@ from flax import struct
 from jax.flatten_util import ravel_pytree
 
 from envs_mjx.env import ACTION_BOUND
-
-if TYPE_CHECKING:
-    from shrl_jax.rollout import Trainer
-    from shrl_jax.trainer import RunConfig
+from envs_mjx.wrappers import wrap_for_training
+from shrl_jax.loop import (
+    Algorithm,
+    LoopConfig,
+    Trainer,
+    make_loop,
+    step_envs,
+    step_metrics,
+)
 
 _LOG_2PI_E = math.log(2.0 * math.pi * math.e)
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -478,18 +483,17 @@ class SeedState:
     key: jax.Array
 
 
-def validate(cfg: RunConfig) -> None:
+def validate(loop: LoopConfig, t: TRPOConfig) -> None:
     """Raises ValueError (one line) for a run config TRPO cannot run."""
-    t = cfg.trpo
     validate_config(t)
-    if cfg.iterations < t.rollout_steps:
+    if loop.iterations < t.rollout_steps:
         raise ValueError(
-            f"steps ({cfg.steps}) must hold at least one rollout of num_envs * "
-            f"trpo.rollout_steps = {cfg.num_envs * t.rollout_steps} env steps"
+            f"steps ({loop.steps}) must hold at least one rollout of num_envs * "
+            f"trpo.rollout_steps = {loop.num_envs * t.rollout_steps} env steps"
         )
-    if cfg.num_envs * t.rollout_steps < t.value_minibatches:
+    if loop.num_envs * t.rollout_steps < t.value_minibatches:
         raise ValueError(
-            f"a rollout of {cfg.num_envs * t.rollout_steps} transitions cannot be "
+            f"a rollout of {loop.num_envs * t.rollout_steps} transitions cannot be "
             f"split into trpo.value_minibatches = {t.value_minibatches} minibatches"
         )
 
@@ -509,8 +513,8 @@ _UPDATE_METRICS = (
 )
 
 
-def make_trpo_train(cfg: RunConfig, env, shield) -> Trainer:
-    """TRPO (and safe-TRPO with an enabled shield) as a `shrl_jax.rollout.Trainer`.
+def make_train(loop: LoopConfig, cfg: TRPOConfig, env, shield) -> Trainer:
+    """TRPO (and safe-TRPO with an enabled shield) as a `shrl_jax.loop.Trainer`.
 
     A trainer step samples a ~ pi in each of a seed's num_envs envs, executes
     shield.apply(obs, constraints, clip(a)) (the plain clip(a) with a disabled shield),
@@ -519,13 +523,10 @@ def make_trpo_train(cfg: RunConfig, env, shield) -> Trainer:
     runs (a `cond` on the unbatched t, so other steps skip it). Steps after the last
     complete rollout of the run are collected but never learnt from.
     """
-    from envs_mjx.wrappers import wrap_for_training
-    from shrl_jax.rollout import make_loop, step_envs, step_metrics
-
-    validate(cfg)
+    validate(loop, cfg)
     venv = wrap_for_training(env)
-    algo = TRPO(cfg.trpo, env.observation_size, env.action_size)
-    n_envs, n_roll = cfg.num_envs, cfg.trpo.rollout_steps
+    algo = TRPO(cfg, env.observation_size, env.action_size)
+    n_envs, n_roll = loop.num_envs, cfg.rollout_steps
     obs_size, act_size = env.observation_size, env.action_size
 
     def init(key: jax.Array) -> SeedState:
@@ -592,7 +593,7 @@ def make_trpo_train(cfg: RunConfig, env, shield) -> Trainer:
         metrics = step_metrics(nxt, safety_m, learn_m)
         return SeedState(env=nxt, agent=agent, rollout=rollout, key=key), metrics
 
-    return make_loop(cfg, algo, init, real_step, cfg.iterations)
+    return make_loop(loop, algo, init, real_step, loop.iterations)
 
 
 # Env steps per seed of a default run: 1,000 updates of 2,048 transitions on the ball
@@ -614,3 +615,6 @@ def run_defaults(env_name: str) -> dict:
         "steps": _DEFAULT_STEPS.get(env_name, 16 * 128 * 20),
         "chunk_steps": 16 * 128 * 20,
     }
+
+
+ALGORITHM = Algorithm("trpo", make_train, run_defaults, validate)

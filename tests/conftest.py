@@ -3,7 +3,7 @@ see experiments/__init__.py), so programs compiled once are loaded in later sess
 
 import os
 
-import experiments  # noqa: F401  sets JAX_COMPILATION_CACHE_DIR before jax is imported
+import experiments  # noqa: F401  isort: skip  sets up JAX (cache, devices) before it starts
 
 import jax  # noqa: E402
 

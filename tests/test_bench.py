@@ -266,8 +266,8 @@ def test_peer_td3_measures_in_a_pinned_subprocess():
 def test_learn_start_finds_nested_warmups():
     import dataclasses
 
+    from shrl_jax.registry import RunConfig
     from shrl_jax.td3 import TD3Config
-    from shrl_jax.trainer import RunConfig
 
     assert trainer_speed._learn_start(RunConfig(algo="td3")) == 2500
     assert trainer_speed._learn_start(RunConfig(algo="safe_td3", num_envs=4, steps=400)) == 625
@@ -287,7 +287,7 @@ def test_learn_start_finds_nested_warmups():
 
 
 def test_chunk_quantum_covers_update_periods():
-    from shrl_jax.trainer import RunConfig
+    from shrl_jax.registry import RunConfig
 
     # TD3: the actor delay of 2 divides the quantum of 32.
     assert trainer_speed._chunk_quantum(RunConfig(algo="td3")) == trainer_speed.CHUNK_QUANTUM

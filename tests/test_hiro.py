@@ -22,9 +22,9 @@ from brax.envs.base import Env, State
 from shrl_jax import hiro, replay, safety_layer
 from shrl_jax.cost_model import CostModel
 from shrl_jax.hiro import HighTransition, HIROConfig
+from shrl_jax.registry import RunConfig, make_train, seed_keys, validate
 from shrl_jax.shield import Shield
 from shrl_jax.td3 import TD3Config
-from shrl_jax.trainer import RunConfig, make_train, seed_keys, validate
 
 # PURE PIECES --------------------------------------------------------------------
 
@@ -440,7 +440,7 @@ def test_safe_hiro_learns_ball_run_and_keeps_the_continuous_cost_negative():
     """safe-HIRO with the task's cost model (cache, trained on first use) and the
     run defaults: it moves toward the goal and stays inside the corridor."""
     from shrl_jax import configs
-    from shrl_jax.trainer import make_env
+    from shrl_jax.registry import make_env
 
     cfg = configs.unflatten(
         RunConfig(),

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from shrl_jax.registry import RunConfig
 from shrl_jax.runner import diagnostic_keys, diagnostic_rows
-from shrl_jax.trainer import RunConfig
 
 
 def test_update_metrics_are_averaged_over_update_steps_only():

@@ -8,12 +8,11 @@ so each shape compiles once.
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.optimize import minimize
-
-import jax
-import jax.numpy as jnp
 
 from shrl_jax.safety_layer import (
     DEFAULT_INFEASIBLE_PENALTY,

@@ -15,9 +15,16 @@ import pytest
 
 from shrl_jax import safety_layer
 from shrl_jax.cost_model import CostModelConfig
+from shrl_jax.registry import (
+    ALGOS,
+    RunConfig,
+    make_env,
+    make_train,
+    seed_keys,
+    validate,
+)
 from shrl_jax.shield import SafetyConfig, Shield, base_algo, is_safe, make_shield
 from shrl_jax.td3 import TD3Config
-from shrl_jax.trainer import ALGOS, RunConfig, make_env, make_train, seed_keys, validate
 
 # c'_i ~ c_i + g_i . a with g = [[1, 0.5], [-1, 0]]: a push along +x is limited by row 0.
 G = np.array([[1.0, 0.5], [-1.0, 0.0]], np.float32)

@@ -13,10 +13,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from shrl_jax import replay
+from shrl_jax import replay, td3
 from shrl_jax.probe_envs import BANDIT_TARGET
+from shrl_jax.registry import RunConfig, make_env, make_train, seed_keys, validate
 from shrl_jax.td3 import TD3Config
-from shrl_jax.trainer import RunConfig, make_env, make_train, seed_keys, validate
 
 BANDIT = RunConfig(
     env="probe_bandit",
@@ -157,7 +157,7 @@ def test_same_seed_same_metrics_and_seeds_differ(bandit):
 
 def test_warmup_actions_are_uniform_then_learning_starts(bandit):
     _, _, _, metrics = bandit
-    warm = BANDIT.warmup_iterations
+    warm = td3.warmup_iterations(BANDIT.loop, BANDIT.td3)
     critic_loss = np.asarray(metrics["loss/critic"])
     assert np.all(critic_loss[:, :warm] == 0.0)
     assert np.all(critic_loss[:, warm:] > 0.0)

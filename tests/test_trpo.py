@@ -11,8 +11,8 @@ from jax.flatten_util import ravel_pytree
 
 from shrl_jax import trpo
 from shrl_jax.probe_envs import BANDIT_TARGET
+from shrl_jax.registry import RunConfig, make_env, make_train, seed_keys
 from shrl_jax.shield import Shield
-from shrl_jax.trainer import RunConfig, make_env, make_train, seed_keys
 from shrl_jax.trpo import TRPO, Batch, TRPOConfig
 
 TINY = TRPOConfig(hidden=(4,), max_kl=0.01)
@@ -241,7 +241,7 @@ def _run(cfg, shield=None):
     if shield is None:
         trainer = make_train(cfg, env)
     else:
-        trainer = trpo.make_trpo_train(cfg, env, shield)
+        trainer = trpo.make_train(cfg.loop, cfg.trpo, env, shield)
     train = jax.jit(trainer.train)
     state, metrics = jax.block_until_ready(train(seed_keys(cfg)))
     return trainer, train, state, jax.tree.map(np.asarray, metrics)

@@ -101,7 +101,7 @@ def _config(
     """The RunConfig `python -m experiments.run env=<env> algo=<algo> seeds=<seeds>`
     would use (the algorithm's run defaults, then ours)."""
     from shrl_jax import configs
-    from shrl_jax.trainer import RunConfig, run_defaults
+    from shrl_jax.registry import RunConfig, run_defaults
 
     values = {
         **run_defaults(algo, env),
@@ -140,8 +140,8 @@ def trainer_speed(
         from jax.sharding import PartitionSpec as P
 
         from shrl_jax import shield as shield_lib
+        from shrl_jax.registry import make_env, make_train, seed_keys
         from shrl_jax.runner import seed_mesh, sharded_chunk
-        from shrl_jax.trainer import make_env, make_train, seed_keys
 
         hits = []
         jax.monitoring.register_event_listener(

@@ -4,7 +4,7 @@
     python -m experiments.bench.trainers [quick=true] [only=td3,trpo]   (prints it only)
     python -m experiments.bench.trainers render=runs/bench/trainers-<time>.json
 
-For every algorithm registered in `shrl_jax.trainer.ALGOS`, on ball_run (preset bsg14,
+For every algorithm registered in `shrl_jax.registry.ALGOS`, on ball_run (preset bsg14,
 the version the pybullet reference ships), at 1, 4, 16 and 64 vmapped seeds: env steps/s
 in total and per seed, time per seed-step, compile time, XLA's buffer bytes per seed and
 the process's peak RSS; td3 and trpo (one per peer family) also at 16 seeds on 2
@@ -48,6 +48,7 @@ from experiments.bench.report import ROOT, machine_stamp, run_json
 from experiments.bench.report import cores as _cores
 from experiments.bench.timing import die_with_parent, exclusive, summarize
 from experiments.bench.trainer_speed import td3_update_speed
+
 SEED_COUNTS = (1, 4, 16, 64)
 PEER_OF = {"td3": "td3", "hiro": "td3", "trpo": "trpo"}
 """The peer each algorithm family is compared with (its safe_ variant shares it)."""
@@ -271,7 +272,7 @@ def plan(algos: tuple[str, ...], quick: bool) -> dict:
 def run(quick: bool, only: tuple[str, ...] = ()) -> dict:
     """Every measurement of one benchmark run (the raw dicts); `only`: a subset of
     the registered algorithms (default: all of them)."""
-    from shrl_jax.trainer import ALGOS
+    from shrl_jax.registry import ALGOS
 
     unknown = [a for a in only if a not in ALGOS]
     if unknown:
@@ -509,7 +510,7 @@ def render(res: dict, machine: str) -> str:
     lines = [
         "### Trainer throughput, against the peers and the machine's limit",
         "",
-        f"Command: `{cmd}` (preset bsg14; every algorithm in `shrl_jax.trainer.ALGOS` at its "
+        f"Command: `{cmd}` (preset bsg14; every algorithm in `shrl_jax.registry.ALGOS` at its "
         "`algo=` defaults; one pinned core per measurement unless said; medians of >= 3 "
         "clean repeats, `~` where fewer were clean)",
         "",

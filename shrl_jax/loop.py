@@ -1,5 +1,6 @@
-"""What every algorithm's trainer shares: the `Trainer` protocol, env stepping, episode
-metrics and the scan loop around an algorithm's step.
+"""The one scan-compiled trainer loop every algorithm shares: its config (`LoopConfig`), the
+contract of an algorithm module (`Algorithm`), the `Trainer` it builds, env stepping, episode
+metrics and the scan around an algorithm's step.
 
 An algorithm supplies two pure functions and gets a `Trainer` from `make_loop`:
 
@@ -7,13 +8,15 @@ An algorithm supplies two pure functions and gets a `Trainer` from `make_loop`:
     real_step(states, t) -> (states, metrics)         (all seeds at once, t unbatched)
 
 `t` is the trainer-step counter (one trainer step = one action in each of a seed's
-`cfg.num_envs` envs). It is shared by all seeds and never vmapped, so an algorithm's
+`loop.num_envs` envs). It is shared by all seeds and never vmapped, so an algorithm's
 `cond`s on it (warm-up, update schedules) stay real branches under the seed vmap instead of
 selects that compute both sides.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -22,9 +25,48 @@ import jax.extend.core as jax_core
 import jax.numpy as jnp
 
 
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    """How long a run is and how it is cut into jitted chunks (per seed)."""
+
+    steps: int = 20_000
+    """Env steps per seed (a multiple of num_envs)."""
+    num_envs: int = 1
+    """Envs stepped per seed in each trainer step."""
+    chunk_steps: int = 5_000
+    """Env steps per seed per jitted chunk."""
+
+    @property
+    def iterations(self) -> int:
+        """Trainer steps per seed."""
+        return self.steps // self.num_envs
+
+    @property
+    def chunk_iterations(self) -> int:
+        return max(1, min(self.iterations, math.ceil(self.chunk_steps / self.num_envs)))
+
+    @property
+    def num_chunks(self) -> int:
+        return math.ceil(self.iterations / self.chunk_iterations)
+
+
+class Algorithm(NamedTuple):
+    """What an algorithm module exports (as `ALGORITHM`) for the registry; its safe_
+    variant is the same algorithm with an enabled shield."""
+
+    name: str
+    """The `algo=` name, also the RunConfig field that holds `config`."""
+    make_train: Callable[..., Any]
+    """make_train(loop, config, env, shield) -> Trainer."""
+    run_defaults: Callable[[str], dict]
+    """run_defaults(env_name) -> dotted RunConfig keys that algo= sets (user keys win)."""
+    validate: Callable[[LoopConfig, Any], None]
+    """validate(loop, config): raises ValueError (one line) for a config it cannot run."""
+
+
 class Trainer(NamedTuple):
-    cfg: Any
-    """The RunConfig."""
+    cfg: LoopConfig
+    """The loop config."""
     algo: Any
     """The algorithm object (e.g. `shrl_jax.td3.TD3`), for tests and benchmarks."""
     init: Callable[[jax.Array], Any]
@@ -32,7 +74,7 @@ class Trainer(NamedTuple):
     step: Callable[[Any, jax.Array], tuple[Any, dict]]
     """step(states, t) -> (states, metrics [seed, ...]) for all seeds (states batched)."""
     chunk: Callable[[Any, jax.Array], tuple[Any, dict]]
-    """chunk(states, t0) -> cfg.chunk_iterations steps; metrics [seed, step, ...]."""
+    """chunk(states, t0) -> loop.chunk_iterations steps; metrics [seed, step, ...]."""
     train: Callable[..., tuple[Any, dict]]
     """train(keys, states=None, t0=0) -> the rest of the run in one scan (tests, small runs)."""
 
@@ -99,7 +141,7 @@ def step_metrics(nxt, safety_metrics: dict, *algo_metrics: dict) -> dict:
 
 
 def make_loop(
-    cfg,
+    loop: LoopConfig,
     algo,
     init: Callable[[jax.Array], Any],
     real_step: Callable[[Any, jax.Array], tuple[Any, dict]],
@@ -130,7 +172,7 @@ def make_loop(
         return jax.lax.cond(t < total_iterations, run, skip, states, t)
 
     def chunk(states, t0: jax.Array):
-        ts = t0 + jnp.arange(cfg.chunk_iterations, dtype=jnp.int32)
+        ts = t0 + jnp.arange(loop.chunk_iterations, dtype=jnp.int32)
         states, metrics = jax.lax.scan(step, states, ts)
         return states, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), metrics)
 
@@ -141,4 +183,4 @@ def make_loop(
         states, metrics = jax.lax.scan(step, states, ts)
         return states, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), metrics)
 
-    return Trainer(cfg=cfg, algo=algo, init=init, step=step, chunk=chunk, train=train)
+    return Trainer(cfg=loop, algo=algo, init=init, step=step, chunk=chunk, train=train)
