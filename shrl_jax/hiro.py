@@ -46,7 +46,7 @@ Updates: `hiro.low.updates_per_step` low-level TD3 updates every trainer step (o
 updates every c trainer steps. Each level acts uniformly at random (actions, goals) for
 its `warmup_steps` env steps and learns after them.
 
-Goal range (`run_defaults`): a window is c = 10 steps of dt = 1/60 s, 1/6 s. The ball
+Goal range (`shrl_jax.params`): a window is c = 10 steps of dt = 1/60 s, 1/6 s. The ball
 rolls at up to ~12 m/s, 2 m per window, so +-0.3 obs units (+-3 m) lets the high level
 ask for full speed in any direction at any speed it can reach, and still for small
 corrections; the car reaches ~3.5 m/s, 0.6 m per window: +-0.1 (+-1 m).
@@ -161,23 +161,6 @@ def validate(loop: LoopConfig, h: HIROConfig) -> None:
             )
     for level in ("low", "high"):
         validate_config(getattr(h, level), f"hiro.{level}")
-
-
-def run_defaults(env_name: str) -> dict:
-    """Dotted RunConfig keys that `algo=hiro` / `algo=safe_hiro` set for a task.
-
-    The goal range follows the agent's reach per window (module docstring). Steps: on
-    ball_run both reach a return of ~1,000 in 15-20k steps; 150k (600 episodes) is the
-    measured run (3 seeds pinned to one core: ~12 min). The car runs the paper's
-    length (~2,000 episodes of 500 steps).
-    """
-    goal_range = 0.1 if env_name.startswith("car") else 0.3
-    steps = 1_000_000 if env_name.startswith("car") else 150_000
-    return {
-        "steps": steps,
-        "num_envs": 1,
-        "hiro.goal_range": goal_range,
-    }
 
 
 # PURE PIECES --------------------------------------------------------------------
@@ -627,4 +610,4 @@ def make_train(loop: LoopConfig, h: HIROConfig, env, shield: Shield) -> Trainer:
     return make_loop(loop, algo, init, real_step, total)
 
 
-ALGORITHM = Algorithm("hiro", make_train, run_defaults, validate)
+ALGORITHM = Algorithm("hiro", make_train, validate)

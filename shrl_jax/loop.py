@@ -58,8 +58,6 @@ class Algorithm(NamedTuple):
     """The `algo=` name, also the RunConfig field that holds `config`."""
     make_train: Callable[..., Any]
     """make_train(loop, config, env, shield) -> Trainer."""
-    run_defaults: Callable[[str], dict]
-    """run_defaults(env_name) -> dotted RunConfig keys that algo= sets (user keys win)."""
     validate: Callable[[LoopConfig, Any], None]
     """validate(loop, config): raises ValueError (one line) for a config it cannot run."""
 

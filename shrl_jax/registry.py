@@ -19,7 +19,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from shrl_jax import hiro, td3, trpo
+from shrl_jax import hiro, params, td3, trpo
 from shrl_jax import shield as shield_lib
 from shrl_jax.hiro import HIROConfig
 from shrl_jax.loop import Algorithm, LoopConfig, Trainer
@@ -128,7 +128,7 @@ def get_algo(algo: str) -> Algorithm:
 
 def run_defaults(algo: str, env_name: str) -> dict:
     """The dotted RunConfig keys that `algo=` sets for `env=` (before the user's)."""
-    return get_algo(algo).run_defaults(env_name)
+    return params.run_defaults(get_algo(algo).name, env_name)
 
 
 def make_train(cfg: RunConfig, env, shield: Shield | None = None, log=None) -> Trainer:

@@ -305,11 +305,6 @@ def validate(loop: LoopConfig, cfg: TD3Config) -> None:
     validate_config(cfg)
 
 
-def run_defaults(env_name: str) -> dict:
-    """TD3 runs at the TD3Config defaults on every task."""
-    return {}
-
-
 @struct.dataclass
 class SeedState:
     """Everything one seed carries from step to step."""
@@ -415,4 +410,4 @@ def make_train(loop: LoopConfig, cfg: TD3Config, env, shield) -> Trainer:
     return make_loop(loop, algo, init, real_step, total)
 
 
-ALGORITHM = Algorithm("td3", make_train, run_defaults, validate)
+ALGORITHM = Algorithm("td3", make_train, validate)

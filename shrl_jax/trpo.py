@@ -596,25 +596,4 @@ def make_train(loop: LoopConfig, cfg: TRPOConfig, env, shield) -> Trainer:
     return make_loop(loop, algo, init, real_step, loop.iterations)
 
 
-# Env steps per seed of a default run: 1,000 updates of 2,048 transitions on the ball
-# tasks (measured on ball_run: ~2,000 return after ~0.35M steps, ~9k env steps/s per
-# seed with 3 seeds on one core), half that on the slower car (episodes of 500 steps).
-_DEFAULT_STEPS = {"ball_circle": 2_048_000, "ball_run": 2_048_000, "car_run": 1_024_000}
-
-
-def run_defaults(env_name: str) -> dict:
-    """Dotted RunConfig keys that algo=trpo / algo=safe_trpo apply before the user's.
-
-    16 envs x 128 steps = 2,048 transitions per seed and update (the reference batch);
-    16 envs per seed make the env step a batch of 16 x seeds. A chunk (progress line,
-    metrics, checkpoint) is 20 rollouts.
-    """
-    return {
-        "num_envs": 16,
-        "trpo.rollout_steps": 128,
-        "steps": _DEFAULT_STEPS.get(env_name, 16 * 128 * 20),
-        "chunk_steps": 16 * 128 * 20,
-    }
-
-
-ALGORITHM = Algorithm("trpo", make_train, run_defaults, validate)
+ALGORITHM = Algorithm("trpo", make_train, validate)

@@ -22,7 +22,7 @@ from brax.envs.base import Env, State
 from shrl_jax import hiro, replay, safety_layer
 from shrl_jax.cost_model import CostModel
 from shrl_jax.hiro import HighTransition, HIROConfig
-from shrl_jax.registry import RunConfig, make_train, seed_keys, validate
+from shrl_jax.registry import RunConfig, make_train, run_defaults, seed_keys, validate
 from shrl_jax.shield import Shield
 from shrl_jax.td3 import TD3Config
 
@@ -208,8 +208,8 @@ def test_validate_rejects_bad_hiro_configs():
 
 
 def test_run_defaults_fit_the_agents_reach():
-    ball = hiro.run_defaults("ball_run")
-    car = hiro.run_defaults("car_run")
+    ball = run_defaults("hiro", "ball_run")
+    car = run_defaults("hiro", "car_run")
     # Per c = 10 steps of 1/60 s the ball covers up to ~2 m, the car ~0.6 m.
     assert ball["hiro.goal_range"] * 10 >= 2.0
     assert 0.6 <= car["hiro.goal_range"] * 10 < ball["hiro.goal_range"] * 10
@@ -445,7 +445,7 @@ def test_safe_hiro_learns_ball_run_and_keeps_the_continuous_cost_negative():
     cfg = configs.unflatten(
         RunConfig(),
         {
-            **hiro.run_defaults("ball_run"),
+            **run_defaults("hiro", "ball_run"),
             "env": "ball_run",
             "algo": "safe_hiro",
             "seeds": 2,
