@@ -2,74 +2,31 @@
 
 Two TD3 levels (`shrl_jax.td3.TD3`), vmapped over seeds like every algorithm:
 
-* The high level acts every `c` env steps, and at every episode start (a goal is drawn
-  at each reset, never carried over from the last episode). Its action is a goal: a
-  relative target on the goal dims, obs[0:2] = 0.1 * (agent x, y) in metres in every
-  task, so a goal is in obs units (1 unit = 10 m) and bounded by +-`goal_range` per dim.
-* Between decisions the goal moves with the agent (goal transition, HIRO eq. 3 of
-  Nachum et al.; "Goal-conditioned HRL", paper sec. 3.3)::
+* The high level acts every `c` env steps and at every episode start. Its action is a
+  goal: a relative target on the goal dims obs[0:2] (0.1 * the agent's xy in metres),
+  bounded by +-`goal_range` per dim. Between decisions the goal moves with the agent
+  (HIRO eq. 3): g_{t+1} = s_t + g_t - s_{t+1} on the goal dims.
+* The low level observes (s, g), acts in the env and is rewarded
+  r_t = -sqrt(||s_t + g_t - s_{t+1}||^2 + 1e-10) (times low_reward_scale). Its next goal
+  always follows the goal transition, also where the high level re-decides (as HIRO's
+  code stores it: the re-decision is the high level's business). s_{t+1} is
+  `info["final_obs"]`, the true next obs, at an episode's last step.
+* The high level stores one window of up to c steps (an episode end cuts it short):
+  (s_t, g_t, R, s_{t+c}, terminal, the states and raw low actions of the window), with
+  R = high_reward_scale * sum_i (R_{t+i} - eta * ||a_{t+i} - a*_{t+i}||), the paper's
+  shaped reward (eq. 4); plain HIRO has a* = a.
+* Off-policy correction (`relabel`): every sampled high batch is relabelled with the
+  current low policy: of the stored g, s_{t+c} - s_t and Gaussian draws around it, the
+  goal under which mu_lo best reproduces the window's actions replaces g.
+* safe-HIRO: the shield (`shrl_jax.shield`) projects the low level's raw action a; the
+  env executes a*, both buffers keep the raw a (what relabelling compares with mu_lo),
+  and the high reward pays eta * ||a - a*||.
 
-      g_{t+1} = s_t + g_t - s_{t+1}                        (on the goal dims)
-
-* The low level observes (s, g) and acts in the env; its intrinsic reward is::
-
-      r_t = -sqrt(||s_t + g_t - s_{t+1}||^2 + 1e-10)       (times low_reward_scale)
-
-  Its transitions are (s_t, g_t, a_t, r_t, s_{t+1}, h(s_t, g_t, s_{t+1}), terminal): the
-  next goal always follows the goal transition, also on the step where the high level
-  re-decides (the standard HIRO treatment, as the original code stores it: the low
-  level learns to pursue a target that stays fixed in the world, and its value of
-  s_{t+1} is the value of continuing toward it; the re-decision is the high level's
-  business, not part of the low level's MDP). s_{t+1} is `info["final_obs"]`, the true
-  next obs, at an episode's last step.
-* The high level stores one transition per window of c steps (or fewer, when an
-  episode end cuts the window): (s_t, g_t, R, s_{t+c}, terminal, the c states
-  s_t..s_{t+c-1}, the c raw low-level actions, the window length), with::
-
-      R = high_reward_scale * sum_{i < c} (R_{t+i} - eta * ||a_{t+i} - a*_{t+i}||)
-
-  i.e. the paper's shaped reward R* = R - eta * correction (eq. 4) summed over the
-  window and scaled (HIRO's code scales by 0.1). Plain HIRO has a* = a (correction 0).
-* Off-policy correction: every sampled high-level batch is relabelled with the current
-  low policy. Candidates: the stored g, s_{t+c} - s_t, and draws from
-  N(s_{t+c} - s_t, (relabel_std * goal_range)^2) per dim, all clipped to the goal range;
-  each is scored by -sum_i ||a_i - mu_lo(s_i, g~_i)||^2 over the window's valid steps,
-  with g~_i following the goal transition from the candidate
-  (g~_i = g~ + s_t - s_{t+i}); the argmax replaces g. See `relabel`.
-* safe-HIRO: the shield (`shrl_jax.shield`) projects the low level's raw action a onto
-  the linearised safe set; the env executes a*, the low buffer and the high window
-  keep the raw a (the low policy's own output, which relabelling compares with mu_lo),
-  and the high reward pays eta * ||a - a*|| (paper eq. 4).
-
-Updates: `hiro.low.updates_per_step` low-level TD3 updates every trainer step (one step
-= one action in each of num_envs envs), and `hiro.high.updates_per_step` high-level
-updates every c trainer steps. Each level acts uniformly at random (actions, goals) for
-its `warmup_steps` env steps and learns after them.
-
-Goal range (`shrl_jax.params`): a window is c = 10 steps of dt = 1/60 s, 1/6 s. The ball
-rolls at up to ~12 m/s, 2 m per window, so +-0.3 obs units (+-3 m) lets the high level
-ask for full speed in any direction at any speed it can reach, and still for small
-corrections; the car reaches ~3.5 m/s, 0.6 m per window: +-0.1 (+-1 m).
-
-Defaults (`HIROConfig`), measured on ball_run with 3 seeds and 40k steps (final return:
-the mean of each seed's last 10 training episodes, then over seeds, with a 95% CI):
-
-* The paper's learning rates (actor 1e-4, critic 1e-3) and the Huber critic loss of
-  HIRO's TF code: HIRO 1075 +- 45, against 959 +- 408 with MSE and actor lr 3e-4.
-* The low level observes the absolute xy (`low_sees_xy`, not HIRO's choice for its ant
-  tasks): with the shield between it and the env, what an action does depends on how
-  close the walls are, and a low level that cannot see them learns a compromise (at a
-  wall it pushed mostly into it and barely forward). safe-HIRO 881 +- 485 with xy,
-  572 +- 464 without.
-* Exploration noise 0.2 of the half-range at both levels: the returns are those of the
-  exploring policy, and more high-level noise cost more than it taught (safe-HIRO:
-  723 at 0.5, 547 at 1.0).
-
-Memory per seed (float32): a low transition holds 2 * (O + k) + A + 2 numbers (ball: 22,
-88 bytes; 200k = 18 MB; O + k less each without xy); a high window holds
-(c + 2) * O + c * A + k + 3 numbers (ball, c = 10: 109, 436 bytes; 200k = 87 MB). Both
-buffers are capped at what the run can fill (`low_capacity`, `high_capacity`): a
-150k-step run holds 150k low transitions (13 MB) and 16k windows (7 MB) per env.
+Updates: `hiro.low.updates_per_step` low updates every trainer step and
+`hiro.high.updates_per_step` high updates every c steps, each level after its own
+`warmup_steps` of uniform random actions or goals. Replay buffers are capped at what
+the run can fill (`low_capacity`, `high_capacity`). The goal ranges and the defaults'
+measurements: README ("HIRO's defaults").
 """
 
 from __future__ import annotations

@@ -216,81 +216,34 @@ def project_with_info(
     zero_tol: float = DEFAULT_ZERO_TOL,
     infeasible_fallback: bool = True,
 ) -> ProjectionInfo:
-    """Exact safety-layer projection (paper eq. 3) with diagnostics.
+    """Exact safety-layer projection (paper eq. 3) with diagnostics:
+    ``min_x 1/2 ||x - a||^2  s.t.  c_i + g_i^T x <= h_i`` for one action.
 
-    Solves ``min_x 1/2 ||x - a||^2  s.t.  c_i + g_i^T x <= h_i`` for one action.
+    Args: action [A]; c [K] current costs; g [K, A] cost gradients (the cost model,
+    paper eq. 2); h [K] or scalar thresholds; rows with ``||g_i|| <= zero_tol`` are
+    constant in x; ``infeasible_fallback=False`` skips the fall-back below (for callers
+    that discard the answer where ``feasible`` is False).
 
-    Args:
-      action: [A] proposed action ``a``.
-      c: [K] current costs ``c_i(s)``.
-      g: [K, A] cost gradients ``g_i(s)`` (the cost model's output, paper eq. 2).
-      h: [K] or scalar thresholds ``h_i``.
-      infeasible_penalty: ``rho`` of the infeasible fall-back (see below).
-      zero_tol: rows with ``||g_i|| <= zero_tol`` are treated as constant in ``x``.
-      infeasible_fallback: False skips the infeasible fall-back (below), for callers
-        that discard the answer where ``feasible`` is False: there the action is
-        returned unchanged (correction, multipliers and n_active 0).
+    Method: rows are normalised (violations become distances, tolerances scale-free);
+    for every set S of at most min(K, A) rows the candidate is the projection onto
+    ``{g_i^T x = h_i - c_i, i in S}`` by a masked, unrolled QR (dependent rows
+    dropped, so no system is singular); of the primal-feasible candidates, those with
+    lam >= 0 are preferred and the nearest one is returned. Exact: the projection is
+    itself a candidate, for the independent subset of its active rows with
+    non-negative multipliers (at most A rows). One active row reproduces Dalal et al.'s
+    closed form. K is at most ``MAX_CONSTRAINTS``.
 
-    Returns:
-      A :class:`ProjectionInfo`.
-
-    Method. Rows are first normalised to unit length (the feasible set is
-    unchanged; violations become distances, so tolerances are scale-free), and the
-    problem is written for the displacement ``d = x - a``. For each subset ``S`` of
-    at most ``min(K, A)`` rows, the candidate is the projection of ``a`` onto the
-    affine set ``{g_i^T x = h_i - c_i, i in S}``, ``d = -G_S^T lam``, computed from a
-    masked, unrolled QR factorisation of ``G_S^T`` (modified Gram-Schmidt; static
-    shapes, rows outside ``S`` are zeroed). Rows linearly dependent on earlier rows
-    of ``S`` (duplicates, parallel rows; orthogonal component below ``64 eps``) are
-    dropped from that candidate, so no system is ever singular. Among candidates
-    that are primal feasible (each row violated by at most ``256 eps`` times
-    ``|slack_i| + ||d||``), those that also have ``lam >= 0`` are preferred, and the
-    one nearest ``a`` is returned. This is exact: the projection is the unique
-    feasible point nearest ``a``, and it is itself a candidate, for the linearly
-    independent subset of its active rows that carries non-negative multipliers
-    (which always exists, and has at most A rows: no more are linearly independent
-    in A dimensions, so larger sets need not be enumerated). With one active
-    constraint this reproduces the closed form of Dalal et al. (Limitation: a vertex
-    formed by rows at an angle below about ``64 eps`` radians, 8e-6 in float32, is
-    treated as degenerate; the instance may then be reported infeasible and take the
-    fall-back below.)
-
-    Complexity: ``O(P (K^3 + K^2 A))`` per action with ``P = sum_{j <= min(K, A)}
-    C(K, j)`` sets, plus ``O(2^K K^3)`` for the infeasible fall-back, which is
-    evaluated as well (the program is branch-free) unless ``infeasible_fallback``
-    is False. K = 2, A = 2: 4 sets; the box projection's K + 2A = 6 rows: 22 sets
-    (of 64). K is limited to ``MAX_CONSTRAINTS`` (6); a larger K raises ValueError
-    at trace time.
-
-    Safe actions: if ``c_i + g_i^T a <= h_i`` holds for every row, ``a`` is returned
-    bit-for-bit with correction exactly 0.0 (selected with ``where``).
-
-    Rows with ``g_i ~ 0`` (``||g_i|| <= zero_tol``) cannot be influenced by the
-    action: they are left out of the projection; if such a row is violated the
-    result is the projection onto the other rows and ``feasible`` is False.
-
-    Infeasible constraints (no ``x`` satisfies all rows with ``g_i != 0``): the
-    result is the exact minimiser of the penalised problem
-    ``1/2 ||x - a||^2 + rho/2 sum_i max(0, (c_i + g_i^T x - h_i) / ||g_i||)^2``
-    (summed squared *distances* to the violated half-spaces, ``rho =
-    infeasible_penalty``), again found by enumerating the ``2^K`` sets of violated
-    rows (each an SPD solve of ``(G_S G_S^T + I / rho) lam = -slack_S`` by an unrolled
-    Cholesky factorisation; it is never singular), keeping the candidate with the
-    smallest penalised objective (exact: that objective is strictly convex and its
-    minimiser is one of the candidates). It is unique and finite, and within
-    ``O(1/rho)`` of the point that minimises the summed squared distances and,
-    among those, is closest to ``a``.
-    ``feasible`` is False and the multipliers are ``rho * violation``.
-
-    Non-finite input (NaN or inf anywhere in ``action, c, g, h``): the action is
-    passed through with its non-finite entries replaced by 0, and ``valid`` and
-    ``feasible`` are False (likewise if the result overflows). Internally all
-    arithmetic runs on sanitised values, so neither outputs nor gradients contain
-    NaN for finite inputs (the map is piecewise affine in ``a``; gradients are those
-    of the selected piece).
-
-    Action bounds are ignored: the projection never clips (see the module docstring
-    for how a caller can impose bounds).
+    Edge cases:
+    - a safe action is returned bit-for-bit, correction exactly 0;
+    - a violated row with g ~ 0 cannot be helped: the other rows are projected onto
+      and ``feasible`` is False;
+    - infeasible rows: the exact minimiser of the penalised problem
+      ``1/2 ||x - a||^2 + rho/2 sum_i max(0, dist_i(x))^2`` (``rho =
+      infeasible_penalty``), by enumerating the 2^K violated sets; unique, finite,
+      ``feasible`` False, multipliers ``rho * violation``;
+    - non-finite input: the action passes through with non-finite entries set to 0,
+      ``valid`` and ``feasible`` False; outputs and gradients stay finite otherwise;
+    - action bounds are ignored (see ``project_into_box``).
     """
     action = jnp.asarray(action)
     c = jnp.asarray(c)

@@ -2,37 +2,21 @@
 
 A `Shield` holds a task's learned linear cost model (paper eq. 2, `shrl_jax.cost_model`)
 and projects each proposed action onto the actions whose predicted next constraint
-values stay at or under the threshold h (paper eq. 3, `shrl_jax.safety_layer`), within
-the env's action box [-1, 1]^A (`envs_mjx.env.ACTION_BOUND`)::
+values stay at or under h (paper eq. 3, `shrl_jax.safety_layer`), within the env's
+action box (`envs_mjx.env.ACTION_BOUND`)::
 
     a* = argmin_{x in [-1,1]^A} 1/2 ||x - clip(a)||^2  s.t.  c_i(s) + g_i(s)^T x <= h
     correction = ||clip(a) - a*||                       (paper sec. 4.3, eq. 4)
 
-Bounds: the paper projects onto the half-spaces and lets the env clip. We measured
-that on the ball tasks: near a wall one step of action moves the next cost by only
-|g| ~ 0.002 per action unit, so the unbounded projection lands tens of units outside
-the box, and clipping it sets the forward thrust by the sign of a small, spurious
-tangential part of the learned g (it reversed the thrust in about 40% of safe-HIRO's
-late actions). `safety_layer.project_into_box` instead solves the QP with the box as
-extra rows, and where no action in the box is safe (the agent cannot stop within one
-step) executes as much of the unbounded correction as fits in the box, in its
-direction. `safety/box_infeasible` counts that case. The paper's behaviour is
-`safety.bounds=clip`. The correction is measured from the clipped proposal (the env
-clips anyway), so an out-of-box Gaussian sample that is safe counts as no correction.
+Where no action in the box is safe, as much of the unbounded correction as fits in the
+box is executed (`safety/box_infeasible` counts it); `safety.bounds=clip` is the paper's
+project-then-clip. The default cost model adds a drift term and wide-spawn data
+(`safety.cost_model.drift=false safety.cost_model.spawn=env` is the paper's). Why both
+defaults differ from the paper: README ("Quick start", "Cost models").
 
-`make_shield(cfg, env)` gives an enabled shield for algorithm names `safe_*` (the cost
-model comes from the orbax cache of `cost_model.load_or_train`, trained on first use)
-and a disabled one otherwise, which passes actions through with correction 0 and
-the same metric keys, so every algorithm's metrics have one layout.
-
-The default cost model is not the paper's (``drift=False, spawn="env"``) but
-``drift=True, spawn="wide"``: measured on held-out transitions near the walls
-(|c| < 0.1), the paper's model agrees with the sign of the next constraint value only
-as often as "c' = c" does (91-94% on the ball tasks), because eq. 2 has no term for
-the velocity's drift, and its car data never reaches a wall (random actions from the
-car's start do not get there). With the drift term and data episodes started across
-the walls the agreement is 99.0-99.9% (README, "Cost models"). The paper's model is
-`safety.cost_model.drift=false safety.cost_model.spawn=env`.
+`make_shield(cfg, env)` gives an enabled shield for `safe_*` names (the cost model from
+`cost_model.load_or_train`'s cache, trained on first use) and a disabled one otherwise,
+which passes actions through with correction 0 and the same metric keys.
 """
 
 from __future__ import annotations
