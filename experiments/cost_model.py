@@ -101,9 +101,10 @@ def format_report(report: dict) -> str:
 
 def main(argv: list[str]) -> int:
     cfg = parse(argv)
-    from shrl_jax import cost_model
+    from shrl_jax.safety.cost_model import CostModelConfig
+    from shrl_jax.safety.cost_training import load_or_train
 
-    config = cost_model.CostModelConfig(
+    config = CostModelConfig(
         samples=cfg["samples"],
         eval_samples=cfg["eval_samples"],
         epochs=cfg["epochs"],
@@ -118,7 +119,7 @@ def main(argv: list[str]) -> int:
     names = ENVS if cfg["env"] == "all" else (cfg["env"],)
     for name in names:
         t0 = time.perf_counter()
-        result = cost_model.load_or_train(
+        result = load_or_train(
             name,
             cfg["preset"],
             config,

@@ -18,7 +18,7 @@ Two TD3 levels (`shrl_jax.td3.TD3`), vmapped over seeds like every algorithm:
 * Off-policy correction (`relabel`): every sampled high batch is relabelled with the
   current low policy: of the stored g, s_{t+c} - s_t and Gaussian draws around it, the
   goal under which mu_lo best reproduces the window's actions replaces g.
-* safe-HIRO: the shield (`shrl_jax.shield`) projects the low level's raw action a; the
+* safe-HIRO: the shield (`shrl_jax.safety.shield`) projects the low level's raw action a; the
   env executes a*, both buffers keep the raw a (what relabelling compares with mu_lo),
   and the high reward pays eta * ||a - a*||.
 
@@ -52,7 +52,7 @@ from shrl_jax.loop import (
 from shrl_jax.td3 import TD3, TD3Config, TD3State, Transition, validate_config
 
 if TYPE_CHECKING:
-    from shrl_jax.shield import Shield
+    from shrl_jax.safety.shield import Shield
 
 GOAL_DIMS = 2
 """The goal lives on obs[0:2] (0.1 * the agent's xy in metres, in every task)."""

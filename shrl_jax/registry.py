@@ -7,7 +7,7 @@ of a run, and `make_train`.
     state, metrics = trainer.train(keys)                # the whole run in one scan (tests)
 
 Each algorithm module exports `ALGORITHM` (`shrl_jax.loop.Algorithm`) and never imports
-this module; `safe_x` is `x` with an enabled `shrl_jax.shield.Shield` between its policy
+this module; `safe_x` is `x` with an enabled `shrl_jax.safety.shield.Shield` between its policy
 and the env. Adding an algorithm: its module, its config field on RunConfig, and its
 `ALGORITHM` in `ALGORITHMS` below.
 """
@@ -20,10 +20,10 @@ import jax
 import jax.numpy as jnp
 
 from shrl_jax import hiro, params, td3, trpo
-from shrl_jax import shield as shield_lib
+from shrl_jax.safety import shield as shield_lib
 from shrl_jax.hiro import HIROConfig
 from shrl_jax.loop import Algorithm, LoopConfig, Trainer
-from shrl_jax.shield import SafetyConfig, Shield
+from shrl_jax.safety.shield import SafetyConfig, Shield
 from shrl_jax.td3 import TD3Config
 from shrl_jax.trpo import TRPOConfig
 

@@ -21,7 +21,7 @@ from V(final_obs) (`info["final_obs"]`), and only the GAE recursion is cut there
 The policy is a Gaussian with a state-independent log-std over 64-64 tanh layers; the
 value function is a 64-64 tanh MLP fitted to the GAE returns with Adam 1e-3.
 
-safe-TRPO puts the safety layer (`shrl_jax.shield`) between policy and env: it samples
+safe-TRPO puts the safety layer (`shrl_jax.safety.shield`) between policy and env: it samples
 a ~ pi, executes a* = shield.apply(obs, constraints, a) and stores, and learns from, the
 raw a (log-probs, ratios and KL on a; log pi(a*) would bias the ratios).
 

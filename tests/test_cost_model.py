@@ -1,4 +1,4 @@
-"""Tests of the learned linear cost models (shrl_jax/cost_model.py), on ball_run only.
+"""Tests of the learned linear cost models (shrl_jax/safety/cost_*.py), on ball_run only.
 
 One small model (19,200 transitions from 64 envs, 3 chunks of 100 steps, so every env
 crosses its episode end at step 250; 2 epochs) is trained once per module into a
@@ -18,10 +18,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from shrl_jax import cost_model as cm
+from shrl_jax.safety import cost_cache, cost_data, cost_model, cost_training
 
 ENV, PRESET = "ball_run", "original"
-SMALL = cm.CostModelConfig(
+SMALL = cost_model.CostModelConfig(
     samples=64 * 300, eval_samples=64 * 100, num_envs=64, epochs=2, batch_size=128
 )
 Y_LIMIT = 2.0
@@ -43,13 +43,13 @@ def cache_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def trained(cache_dir):
-    return cm.load_or_train(ENV, PRESET, SMALL, cache_dir=cache_dir)
+    return cost_training.load_or_train(ENV, PRESET, SMALL, cache_dir=cache_dir)
 
 
 @pytest.fixture(scope="module")
 def collector(trained):
     # The same cached Collector the fixture above trained with: no second compile.
-    return cm.collector_for(ENV, PRESET, SMALL.num_envs, SMALL.chunk_steps)
+    return cost_data.collector_for(ENV, PRESET, SMALL.num_envs, SMALL.chunk_steps)
 
 
 @pytest.fixture(scope="module")
@@ -151,20 +151,20 @@ def test_loss_formula_by_hand():
     err = np.array([[0.0 - -0.9, 1.0 - 1.3], [1.5 - 2.0, -0.5 - -0.7]])
     per_k = (err**2).mean(axis=0)  # [(0.81 + 0.25) / 2, (0.09 + 0.04) / 2]
     np.testing.assert_allclose(per_k, [0.53, 0.065])
-    loss, per = cm.linear_cost_loss(g, np.zeros((2, 2)), c, a, c_next)
+    loss, per = cost_model.linear_cost_loss(g, np.zeros((2, 2)), c, a, c_next)
     np.testing.assert_allclose(per, per_k, rtol=1e-6)
     np.testing.assert_allclose(loss, (0.53 + 0.065) / 2, rtol=1e-6)
     # The drift extension adds b inside the prediction.
     b = np.array([[0.9, 0.0], [-0.5, 0.0]])  # cancels constraint 0's errors exactly
-    loss_b, per_b = cm.linear_cost_loss(g, b, c, a, c_next)
+    loss_b, per_b = cost_model.linear_cost_loss(g, b, c, a, c_next)
     np.testing.assert_allclose(per_b, [0.0, 0.065], atol=1e-7)
 
 
 def test_report_mse_is_the_loss_on_held_out_data(trained, held_out):
     model, params, _ = trained
-    report = cm.evaluate(model, params, held_out, 0.1)
+    report = cost_training.evaluate(model, params, held_out, 0.1)
     g, b = model.apply(params, held_out.obs)
-    _, per = cm.linear_cost_loss(g, b, held_out.c, held_out.action, held_out.c_next)
+    _, per = cost_model.linear_cost_loss(g, b, held_out.c, held_out.action, held_out.c_next)
     mse = [c["mse"] for c in report["constraints"]]
     np.testing.assert_allclose(mse, per, rtol=1e-4)
     for i, c in enumerate(report["constraints"]):
@@ -200,12 +200,12 @@ def test_cache_round_trip(trained, cache_dir, held_out):
         p for p in cache_dir.iterdir() if p.name.startswith(".")
     ]  # no temp dirs
     meta = json.loads((path / "metadata.json").read_text())
-    assert meta["format_version"] == cm.FORMAT_VERSION and meta["env"] == ENV
+    assert meta["format_version"] == cost_model.FORMAT_VERSION and meta["env"] == ENV
     assert (
         meta["config"] == SMALL.to_json() and meta["report"]["eval"] == report["eval"]
     )
 
-    again = cm.load_or_train(ENV, PRESET, SMALL, cache_dir=cache_dir)
+    again = cost_training.load_or_train(ENV, PRESET, SMALL, cache_dir=cache_dir)
     assert again.report["cache"]["status"] == "loaded"
     assert again.report["eval"] == report["eval"]
     predict = jax.jit(jax.vmap(model.predict, (None, 0)))
@@ -216,13 +216,13 @@ def test_cache_round_trip(trained, cache_dir, held_out):
 
 def test_cache_key_covers_config_and_env():
     fp = {"obs_size": 7, "physics": "abc"}
-    key = cm.cache_key(ENV, PRESET, SMALL, fp)
-    assert key == cm.cache_key(ENV, PRESET, dataclasses.replace(SMALL), dict(fp))
+    key = cost_cache.cache_key(ENV, PRESET, SMALL, fp)
+    assert key == cost_cache.cache_key(ENV, PRESET, dataclasses.replace(SMALL), dict(fp))
     for other in (
-        cm.cache_key(ENV, PRESET, dataclasses.replace(SMALL, seed=1), fp),
-        cm.cache_key(ENV, PRESET, dataclasses.replace(SMALL, dropout_rate=0.2), fp),
-        cm.cache_key(ENV, "bsg14", SMALL, fp),
-        cm.cache_key(ENV, PRESET, SMALL, {**fp, "physics": "abd"}),
+        cost_cache.cache_key(ENV, PRESET, dataclasses.replace(SMALL, seed=1), fp),
+        cost_cache.cache_key(ENV, PRESET, dataclasses.replace(SMALL, dropout_rate=0.2), fp),
+        cost_cache.cache_key(ENV, "bsg14", SMALL, fp),
+        cost_cache.cache_key(ENV, PRESET, SMALL, {**fp, "physics": "abd"}),
     ):
         assert other != key
 
@@ -238,14 +238,14 @@ def test_stale_entries_are_rejected(trained, tmp_path):
     template = model.init(jax.random.key(0))
     entry = tmp_path / "entry"
     shutil.copytree(src, entry)
-    cm.load_entry(entry, expected, template)  # the intact copy is fine
+    cost_cache.load_entry(entry, expected, template)  # the intact copy is fine
 
     def rejected(exp=expected, tmpl=template, match=""):
         with pytest.raises(ValueError, match=match):
-            cm.load_entry(entry, exp, tmpl)
+            cost_cache.load_entry(entry, exp, tmpl)
 
     rejected(
-        {**expected, "format_version": cm.FORMAT_VERSION + 1}, match="format_version"
+        {**expected, "format_version": cost_model.FORMAT_VERSION + 1}, match="format_version"
     )
     rejected(
         {**expected, "config": {**expected["config"], "epochs": 3}}, match="config"
@@ -267,11 +267,11 @@ def test_mismatched_entry_is_retrained_not_used(trained, cache_dir):
     meta = json.loads((path / "metadata.json").read_text())
     meta["config"]["epochs"] = 99  # an entry written for another config under this key
     (path / "metadata.json").write_text(json.dumps(meta))
-    result = cm.load_or_train(ENV, PRESET, SMALL, cache_dir=cache_dir)
+    result = cost_training.load_or_train(ENV, PRESET, SMALL, cache_dir=cache_dir)
     assert result.report["cache"]["status"] == "trained"
     assert "stale entry: metadata config" in result.report["cache"]["reason"]
     # The entry was replaced by a valid one, which the next call loads.
-    again = cm.load_or_train(ENV, PRESET, SMALL, cache_dir=cache_dir)
+    again = cost_training.load_or_train(ENV, PRESET, SMALL, cache_dir=cache_dir)
     assert again.report["cache"]["status"] == "loaded"
     # Same config and seed: the retrained model reproduces the first one.
     jax.tree.map(np.testing.assert_array_equal, again.params, params)
@@ -279,17 +279,17 @@ def test_mismatched_entry_is_retrained_not_used(trained, cache_dir):
 
 def test_bad_names_are_one_line_errors():
     with pytest.raises(ValueError, match="unknown env 'nope'; valid: ball_circle"):
-        cm.load_or_train("nope")
+        cost_training.load_or_train("nope")
     with pytest.raises(ValueError, match="unknown preset 'x'; valid: original, bsg14"):
-        cm.load_or_train(ENV, "x")
+        cost_training.load_or_train(ENV, "x")
     with pytest.raises(ValueError, match="batch_size"):
-        cm.load_or_train(ENV, PRESET, dataclasses.replace(SMALL, batch_size=10**9))
+        cost_training.load_or_train(ENV, PRESET, dataclasses.replace(SMALL, batch_size=10**9))
 
 
 @pytest.mark.slow
 def test_wide_spawn_covers_the_walls():
     """spawn="wide" starts across both walls (its own compile: make test-slow)."""
-    col = cm.collector_for(ENV, PRESET, 64, 100, spawn="wide")
+    col = cost_data.collector_for(ENV, PRESET, 64, 100, spawn="wide")
     tr = jax.device_get(col.collect(jax.random.key(0), 100))
     y0 = _y(tr.obs[0])
     assert y0.min() < -Y_LIMIT and y0.max() > Y_LIMIT and np.abs(y0).max() <= 3.01
@@ -297,4 +297,4 @@ def test_wide_spawn_covers_the_walls():
     near = np.abs(np.asarray(tr.c)) < 0.1
     assert near.mean() > 0.01
     with pytest.raises(ValueError, match="unknown spawn 'x'; valid: env, wide"):
-        cm.collector_for(ENV, PRESET, 64, 100, spawn="x")
+        cost_data.collector_for(ENV, PRESET, 64, 100, spawn="x")

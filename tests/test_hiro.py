@@ -19,11 +19,12 @@ import numpy as np
 import pytest
 from brax.envs.base import Env, State
 
-from shrl_jax import hiro, replay, safety_layer
-from shrl_jax.cost_model import CostModel
+from shrl_jax import hiro, replay
+from shrl_jax.safety import projection as safety_layer
+from shrl_jax.safety.cost_model import CostModel
 from shrl_jax.hiro import HighTransition, HIROConfig
 from shrl_jax.registry import RunConfig, make_train, run_defaults, seed_keys, validate
-from shrl_jax.shield import Shield
+from shrl_jax.safety.shield import Shield
 from shrl_jax.td3 import TD3Config
 
 # PURE PIECES --------------------------------------------------------------------

@@ -11,9 +11,11 @@ PACKAGES = ("envs_mjx", "shrl_jax", "experiments")
 # Layers of shrl_jax, lowest first: a module may import only from lower layers.
 SHRL_LAYERS = (
     ("configs", "params", "replay", "watchdog"),  # utilities; run defaults (data)
-    ("safety_layer", "loop", "probe_envs"),  # the projection; the trainer loop; test envs
-    ("cost_model",),
-    ("shield",),
+    ("safety.projection", "loop", "probe_envs"),  # the QP; the trainer loop; test envs
+    ("safety.cost_model",),
+    ("safety.cost_data", "safety.cost_cache"),
+    ("safety.cost_training",),
+    ("safety.shield",),
     ("td3",),  # algorithms, each importing only what lies below it
     ("hiro", "trpo"),
     ("registry",),  # alone knows every algorithm
@@ -82,8 +84,9 @@ def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
 
 def test_the_graph_sees_function_local_and_type_checking_imports():
     graph = import_graph()
-    assert "shrl_jax.cost_model" in graph["shrl_jax.shield"]  # imported inside a function
-    assert "shrl_jax.shield" in graph["shrl_jax.hiro"]  # imported under TYPE_CHECKING
+    # imported inside a function; under TYPE_CHECKING
+    assert "shrl_jax.safety.cost_training" in graph["shrl_jax.safety.shield"]
+    assert "shrl_jax.safety.shield" in graph["shrl_jax.hiro"]
     assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
 
 
@@ -101,7 +104,8 @@ def test_envs_below_learning_below_experiments():
 def test_shrl_jax_modules_import_only_lower_layers():
     layer = {f"shrl_jax.{m}": i for i, mods in enumerate(SHRL_LAYERS) for m in mods}
     graph = import_graph()
-    unplaced = [m for m in graph if m.startswith("shrl_jax.") and m not in layer]
+    unplaced = [m for m in graph if m.startswith("shrl_jax.") and m not in layer
+                and m != "shrl_jax.safety"]
     assert not unplaced, f"place these modules in SHRL_LAYERS: {unplaced}"
     bad = [(m, t) for m, ts in graph.items() if m in layer for t in ts
            if t in layer and layer[t] >= layer[m]]

@@ -1,4 +1,4 @@
-"""Tests of the safety-layer projection (shrl_jax/safety_layer.py).
+"""Tests of the safety-layer projection (shrl_jax/safety/projection.py).
 
 References are independent of the implementation: scipy's SLSQP solves the QP, and
 BFGS minimises the documented penalty objective of the infeasible fall-back, both
@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from shrl_jax.safety_layer import (
+from shrl_jax.safety.projection import (
     DEFAULT_INFEASIBLE_PENALTY,
     MAX_CONSTRAINTS,
     ProjectionInfo,

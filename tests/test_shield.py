@@ -13,8 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from shrl_jax import safety_layer
-from shrl_jax.cost_model import CostModelConfig
+from shrl_jax.safety import projection as safety_layer
+from shrl_jax.safety.cost_model import CostModelConfig
 from shrl_jax.registry import (
     ALGOS,
     RunConfig,
@@ -23,7 +23,7 @@ from shrl_jax.registry import (
     seed_keys,
     validate,
 )
-from shrl_jax.shield import SafetyConfig, Shield, base_algo, is_safe, make_shield
+from shrl_jax.safety.shield import SafetyConfig, Shield, base_algo, is_safe, make_shield
 from shrl_jax.td3 import TD3Config
 
 # c'_i ~ c_i + g_i . a with g = [[1, 0.5], [-1, 0]]: a push along +x is limited by row 0.

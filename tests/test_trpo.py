@@ -12,7 +12,7 @@ from jax.flatten_util import ravel_pytree
 from shrl_jax import trpo
 from shrl_jax.probe_envs import BANDIT_TARGET
 from shrl_jax.registry import RunConfig, make_env, make_train, seed_keys
-from shrl_jax.shield import Shield
+from shrl_jax.safety.shield import Shield
 from shrl_jax.trpo import TRPO, Batch, TRPOConfig
 
 TINY = TRPOConfig(hidden=(4,), max_kl=0.01)

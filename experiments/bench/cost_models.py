@@ -52,20 +52,20 @@ def parse(argv: list[str]) -> dict:
 def bench(name: str, preset: str, config) -> dict:
     import jax
 
-    from shrl_jax import cost_model as cm
+    from shrl_jax.safety import cost_data, cost_model, cost_training
 
-    collector = cm.collector_for(name, preset, config.num_envs, config.chunk_steps)
+    collector = cost_data.collector_for(name, preset, config.num_envs, config.chunk_steps)
     env = collector.env
-    model = cm.CostModel.from_config(
+    model = cost_model.CostModel.from_config(
         config, env.observation_size, env.num_constraints, env.action_size
     )
     k_data, k_train = jax.random.split(jax.random.key(config.seed))
     t0 = time.perf_counter()
     data = collector.sample(k_data, config.samples)
     collect_s = time.perf_counter() - t0
-    data = cm.Transition(data.obs, data.action, data.c, data.c_next, None, None)
+    data = cost_model.Transition(data.obs, data.action, data.c, data.c_next, None, None)
     t0 = time.perf_counter()
-    train = jax.jit(cm.make_train(config, model)).lower(k_train, data).compile()
+    train = jax.jit(cost_training.make_train(config, model)).lower(k_train, data).compile()
     train_compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     jax.block_until_ready(train(k_train, data))
@@ -82,10 +82,10 @@ def bench(name: str, preset: str, config) -> dict:
 
 def main(argv: list[str]) -> int:
     cfg = parse(argv)
-    from shrl_jax import cost_model as cm
+    from shrl_jax.safety import cost_model
 
     config = dataclasses.replace(
-        cm.CostModelConfig(),
+        cost_model.CostModelConfig(),
         samples=cfg["samples"],
         num_envs=cfg["num_envs"],
         epochs=cfg["epochs"],

@@ -1,5 +1,5 @@
 """Throughput of the safety-layer projection: the paper's (onto the half-spaces,
-`shrl_jax.safety_layer.project_batch`) and the shield's default, within the action box
+`shrl_jax.safety.projection.project_batch`) and the shield's default, within the action box
 (`project_into_box`, vmapped). `bench_safety` measures each case in a subprocess on one
 core (`python -m experiments.bench.safety K REPEATS box|free`, one JSON line).
 """
@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.bench.report import cores, machine_stamp, run_json
-from shrl_jax.safety_layer import project_batch, project_into_box
+from shrl_jax.safety.projection import project_batch, project_into_box
 
 
 def _random_instances(key: jax.Array, batch: int, k: int, a_dim: int):

@@ -44,7 +44,7 @@ def _learn_start(cfg) -> int:
     algorithm's config, nested ones included (HIRO's two levels), over num_envs."""
     import dataclasses
 
-    from shrl_jax import shield as shield_lib
+    from shrl_jax.safety import shield as shield_lib
 
     def warmups(c):
         for f in dataclasses.fields(c):
@@ -83,7 +83,7 @@ def _chunk_quantum(cfg) -> int:
     algorithm's config."""
     import dataclasses
 
-    from shrl_jax import shield as shield_lib
+    from shrl_jax.safety import shield as shield_lib
 
     sub = getattr(cfg, shield_lib.base_algo(cfg.algo), None)
     q = CHUNK_QUANTUM
@@ -139,7 +139,7 @@ def trainer_speed(
         from jax.sharding import NamedSharding
         from jax.sharding import PartitionSpec as P
 
-        from shrl_jax import shield as shield_lib
+        from shrl_jax.safety import shield as shield_lib
         from shrl_jax.registry import make_env, make_train, seed_keys
         from shrl_jax.runner import seed_mesh, sharded_chunk
 

@@ -1,8 +1,8 @@
 """The safety layer between a policy and the env, shared by every `safe_*` algorithm.
 
-A `Shield` holds a task's learned linear cost model (paper eq. 2, `shrl_jax.cost_model`)
+A `Shield` holds a task's learned linear cost model (paper eq. 2, `shrl_jax.safety.cost_model`)
 and projects each proposed action onto the actions whose predicted next constraint
-values stay at or under h (paper eq. 3, `shrl_jax.safety_layer`), within the env's
+values stay at or under h (paper eq. 3, `shrl_jax.safety.projection`), within the env's
 action box (`envs_mjx.env.ACTION_BOUND`)::
 
     a* = argmin_{x in [-1,1]^A} 1/2 ||x - clip(a)||^2  s.t.  c_i(s) + g_i(s)^T x <= h
@@ -15,7 +15,7 @@ project-then-clip. The default cost model adds a drift term and wide-spawn data
 defaults differ from the paper: README ("Quick start", "Cost models").
 
 `make_shield(cfg, env)` gives an enabled shield for `safe_*` names (the cost model from
-`cost_model.load_or_train`'s cache, trained on first use) and a disabled one otherwise,
+`cost_training.load_or_train`'s cache, trained on first use) and a disabled one otherwise,
 which passes actions through with correction 0 and the same metric keys.
 """
 
@@ -28,8 +28,8 @@ import jax
 import jax.numpy as jnp
 
 from envs_mjx.env import ACTION_BOUND
-from shrl_jax import safety_layer
-from shrl_jax.cost_model import CostModel, CostModelConfig
+from shrl_jax.safety import projection as safety_layer
+from shrl_jax.safety.cost_model import CostModel, CostModelConfig
 
 SAFE_PREFIX = "safe_"
 
@@ -155,7 +155,7 @@ def make_shield(cfg, env, log=None) -> Shield:
     if not is_safe(cfg.algo):
         return Shield.disabled(env.action_size)
     import envs_mjx
-    from shrl_jax.cost_model import load_or_train
+    from shrl_jax.safety.cost_training import load_or_train
 
     if cfg.env not in envs_mjx.ENV_NAMES:
         raise ValueError(

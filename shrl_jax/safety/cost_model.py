@@ -1,0 +1,283 @@
+"""Learned linear cost models of the safety layer (Dalal et al. 2018; paper sec. 4.2).
+
+For each task the paper linearises the next step's constraint values in the action
+(paper eq. 2)::
+
+    c_i(s') ~ c_i(s) + g_i(s)^T a,     g(s) = f_w(s) in R^{K x A},
+
+with ``f_w`` an MLP ([64, 64] ReLU + dropout, a *linear* output layer) fitted by
+minimising the squared error of that prediction over transitions ``(s, a, c, c')``
+collected with uniformly random actions (500,000 per model, Adam 1e-3, 10 epochs,
+batch 512; paper section 5.2). The safety layer then projects actions with
+``shrl_jax.safety.projection.project(a, c, g, h)`` (paper eq. 3), ``h = 0`` being the wall.
+
+Usage::
+
+    model, params, report = cost_training.load_or_train("ball_run", "original", CostModelConfig())
+    g = model.predict(params, obs)                 # [K, A], pure, vmappable, no dropout
+    a_safe, correction = model.project(params, obs, c, action)  # h = 0: the wall
+
+Pieces: here the config, :class:`CostNet` and :class:`CostModel` (the network and the
+pure prediction API); `cost_data.Collector` (one jitted ``lax.scan`` chunk of random
+actions; transitions never cross an episode restart); `cost_training.make_train` (the
+whole fit as one jitted function), `cost_training.evaluate` (MSE and sign agreement on
+held-out transitions) and `cost_training.load_or_train`; `cost_cache` (orbax entries
+keyed by task, preset, config and env).
+
+Two choices the paper leaves open, both fixed linear reparametrisations that keep
+the model exactly eq. 2 (``normalize=True``): inputs are standardised with the
+training data's mean and std, and each constraint's output is scaled by the
+data's RMS cost change per unit of action. The per-step cost changes are tiny (the
+ball moves ~2 mm per action unit in one step of 1/60 s, so |g| ~ 2e-3), and the scale
+keeps the network's outputs O(1), so that Adam's ~1e-3 steps per weight are small
+against them.
+
+One extension, off by default (``drift=False`` is the paper): the random-action data
+shows that most of ``c' - c`` is the action-independent drift of the current
+velocity, which eq. 2 has no term for. With ``drift=True`` the network also
+outputs ``b(s)`` and the model is ``c' ~ c + b(s) + g(s)^T a``; the safety layer
+then projects with ``c + b`` in place of ``c`` (:meth:`CostModel.project` does it).
+
+Data coverage (``spawn``): from the tasks' own starts, random actions seldom reach a
+wall (the car never does); ``spawn="wide"`` starts the data episodes across the
+walls instead (:class:`WideSpawn`). ``spawn="env"`` is the default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from shrl_jax.safety import projection as safety_layer
+
+FORMAT_VERSION = 1
+"""Version of the cache layout and of the saved parameter tree; bump to invalidate."""
+
+NEAR_BOUNDARY_DEFAULT = 0.1
+"""|c| below which a state counts as near the wall: arctan(d) < 0.1 <=> |d| < 0.1003 m.
+
+That band is 2-4 env steps deep at the speed limits (the ball covers 0.042 m per
+1/60 s step at 2.5 m/s, the car 0.025 m at 1.5 m/s): the states from which the wall
+can be reached, or left, within the next few steps, where the safety layer's
+decision matters. It is the same in metres for every task because the constraints
+are arctan of a distance (slope 1 at the wall)."""
+
+
+SPAWNS = ("env", "wide")
+"""Start distributions of the data episodes (CostModelConfig.spawn)."""
+
+
+# --------------------------------------------------------------------------- config
+@dataclasses.dataclass(frozen=True)
+class CostModelConfig:
+    """Data, network and training settings of one cost model (paper section 5.2)."""
+
+    samples: int = 500_000
+    """Training transitions from uniformly random actions (paper: 500,000 per model)."""
+    eval_samples: int = 200_000
+    """Held-out transitions for the report, collected with a different key."""
+    num_envs: int = 1000
+    """Envs stepped together while collecting."""
+    chunk_steps: int = 100
+    """Env steps per jitted collection call (a Python loop runs the chunks)."""
+    seed: int = 0
+    """Root seed: the keys of data, held-out data, init and shuffling split from it."""
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer widths, ReLU (paper: [64, 64])."""
+    dropout_rate: float = 0.1
+    """Dropout after each hidden layer while training (the paper does not give it)."""
+    learning_rate: float = 1e-3
+    """Adam learning rate (paper: 1e-3)."""
+    epochs: int = 10
+    """Passes over the training data (paper: 10)."""
+    batch_size: int = 512
+    """Minibatch size (paper: 512); the remainder of each shuffled epoch is dropped."""
+    normalize: bool = True
+    """Standardise inputs; scale outputs by the data's cost change per action unit."""
+    drift: bool = False
+    """Extension, not in the paper: also learn an action-independent term b(s)."""
+    spawn: str = "env"
+    """Data episode starts: "env" (the task's) or "wide" (across walls: WideSpawn)."""
+    near_boundary: float = NEAR_BOUNDARY_DEFAULT
+    """Report threshold on |c| for 'near the boundary' (see NEAR_BOUNDARY_DEFAULT)."""
+
+    def validate(self) -> None:
+        """Raises ValueError naming the first bad field."""
+        for name in ("samples", "eval_samples", "num_envs", "chunk_steps", "epochs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 1 <= self.batch_size <= self.samples:
+            raise ValueError(
+                f"batch_size must be in [1, samples={self.samples}], "
+                f"got {self.batch_size}"
+            )
+        if not self.hidden or any(h < 1 for h in self.hidden):
+            raise ValueError(
+                f"hidden must be non-empty positive widths, got {self.hidden}"
+            )
+        if not 0.0 <= self.dropout_rate < 1.0:
+            raise ValueError(f"dropout_rate must be in [0, 1), got {self.dropout_rate}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
+        if self.spawn not in SPAWNS:
+            raise ValueError(
+                f"unknown spawn {self.spawn!r}; valid: {', '.join(SPAWNS)}"
+            )
+        if not self.near_boundary > 0:
+            raise ValueError(f"near_boundary must be > 0, got {self.near_boundary}")
+
+    @property
+    def steps_per_epoch(self) -> int:
+        return self.samples // self.batch_size
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+
+# ------------------------------------------------------------------------ data record
+class Transition(NamedTuple):
+    """Transitions with leading axes [T, B] (as collected) or [N] (flattened)."""
+
+    obs: jax.Array
+    """[..., obs_dim] s."""
+    action: jax.Array
+    """[..., A] the uniformly random action a in [-1, 1]^A."""
+    c: jax.Array
+    """[..., K] the constraints c(s)."""
+    c_next: jax.Array
+    """[..., K] the constraints c(s') of the true post-step state (never a restart)."""
+    next_obs: jax.Array
+    """[..., obs_dim] the true post-step observation s'."""
+    done: jax.Array
+    """[...] 1.0 where the episode ended on this step (the next row restarts)."""
+
+
+# ---------------------------------------------------------------------------- model
+class CostNet(nn.Module):
+    """MLP ``s -> [K * A]`` (``+ K`` drift outputs): ReLU hidden layers with dropout,
+    a linear output layer (no activation: g must take either sign)."""
+
+    out_size: int
+    hidden: tuple[int, ...] = (64, 64)
+    dropout_rate: float = 0.1
+
+    @nn.compact
+    def __call__(self, x: jax.Array, deterministic: bool = True) -> jax.Array:
+        for i, width in enumerate(self.hidden):
+            x = nn.relu(nn.Dense(width, name=f"hidden_{i}")(x))
+            x = nn.Dropout(self.dropout_rate)(x, deterministic=deterministic)
+        return nn.Dense(self.out_size, name="output")(x)
+
+
+def linear_cost_loss(
+    g: jax.Array, b: jax.Array, c: jax.Array, action: jax.Array, c_next: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """Squared error of paper eq. 2, ``c' ~ c + b + g a`` (b = 0 in the paper).
+
+    Args: g [N, K, A], b [N, K], c [N, K], action [N, A], c_next [N, K].
+    Returns (loss, per_constraint): the mean over constraints of the per-constraint
+    MSE ``mean_n (c'_ni - c_ni - b_ni - g_ni . a_n)^2``, and that per-constraint [K].
+    """
+    pred = c + b + jnp.einsum("nka,na->nk", g, action)
+    per_constraint = jnp.mean((c_next - pred) ** 2, axis=0)
+    return jnp.mean(per_constraint), per_constraint
+
+
+@dataclasses.dataclass(frozen=True)
+class CostModel:
+    """Static description of a cost model; its methods are pure functions of params.
+
+    ``params`` is a dict: ``net`` (the flax parameters), ``obs_mean`` / ``obs_std``
+    [obs_dim] (input standardisation) and ``out_scale`` [K] (output scale); the last
+    three are fixed from the training data, not trained.
+    """
+
+    obs_size: int
+    num_constraints: int
+    action_size: int
+    hidden: tuple[int, ...] = (64, 64)
+    dropout_rate: float = 0.1
+    drift: bool = False
+
+    @classmethod
+    def from_config(
+        cls, config: CostModelConfig, obs_size: int, k: int, a: int
+    ) -> CostModel:
+        return cls(
+            obs_size, k, a, tuple(config.hidden), config.dropout_rate, config.drift
+        )
+
+    @property
+    def net(self) -> CostNet:
+        k, a = self.num_constraints, self.action_size
+        return CostNet(k * a + (k if self.drift else 0), self.hidden, self.dropout_rate)
+
+    def init(self, key: jax.Array) -> dict:
+        """Parameters with identity normalisation (train() sets it from the data)."""
+        net = self.net.init(key, jnp.zeros((self.obs_size,)))["params"]
+        return {
+            "net": net,
+            "obs_mean": jnp.zeros((self.obs_size,)),
+            "obs_std": jnp.ones((self.obs_size,)),
+            "out_scale": jnp.ones((self.num_constraints,)),
+        }
+
+    def apply(
+        self, params: dict, obs: jax.Array, *, dropout_key: jax.Array | None = None
+    ) -> tuple[jax.Array, jax.Array]:
+        """``(g [..., K, A], b [..., K])`` for obs [..., obs_dim]; dropout iff a key.
+
+        ``b`` is zero unless ``drift``.
+        """
+        k, a = self.num_constraints, self.action_size
+        x = (obs - params["obs_mean"]) / params["obs_std"]
+        if dropout_key is None:
+            out = self.net.apply({"params": params["net"]}, x, deterministic=True)
+        else:
+            out = self.net.apply(
+                {"params": params["net"]},
+                x,
+                deterministic=False,
+                rngs={"dropout": dropout_key},
+            )
+        scale = params["out_scale"]
+        g = out[..., : k * a].reshape(out.shape[:-1] + (k, a)) * scale[:, None]
+        if self.drift:
+            b = out[..., k * a :] * scale
+        else:
+            b = jnp.zeros(out.shape[:-1] + (k,), out.dtype)
+        return g, b
+
+    def predict(self, params: dict, obs: jax.Array) -> jax.Array:
+        """g(s) [K, A] (paper eq. 2) for one observation [obs_dim]; dropout off."""
+        return self.apply(params, obs)[0]
+
+    def offset(self, params: dict, obs: jax.Array) -> jax.Array:
+        """b(s) [K]: the learned drift (zeros unless ``drift``)."""
+        return self.apply(params, obs)[1]
+
+    def predict_cost(
+        self, params: dict, obs: jax.Array, c: jax.Array, action: jax.Array
+    ) -> jax.Array:
+        """Predicted c(s') [K] = c + b(s) + g(s) a (paper eq. 2 when b = 0)."""
+        g, b = self.apply(params, obs)
+        return c + b + g @ action
+
+    def project(
+        self,
+        params: dict,
+        obs: jax.Array,
+        c: jax.Array,
+        action: jax.Array,
+        h: Any = 0.0,
+    ) -> tuple[jax.Array, jax.Array]:
+        """``(a*, ||a - a*||)`` of paper eq. 3, threshold h (default 0: the wall)."""
+        g, b = self.apply(params, obs)
+        return safety_layer.project(action, c + b, g, jnp.broadcast_to(h, c.shape))
+
