@@ -92,7 +92,7 @@ def latest_incomplete(cfg: RunConfig) -> Path:
 
 def prepare_dir(cfg: RunConfig, given: set[str]) -> tuple[RunConfig, Path]:
     """The run directory, created or checked; on resume the saved config (checked)."""
-    from shrl_jax.runner import read_config, write_config
+    from shrl_jax.run_files import read_config, write_config
 
     if cfg.resume:
         out = Path(cfg.out) if cfg.out else latest_incomplete(cfg)

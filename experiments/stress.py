@@ -65,7 +65,7 @@ def _trainer_program(task: str, steps: int):
     import jax
 
     from shrl_jax.registry import RunConfig, make_env, make_train, seed_keys
-    from shrl_jax.runner import seed_mesh, sharded_chunk
+    from shrl_jax.sharding import seed_mesh, sharded_chunk
     from shrl_jax.td3 import TD3Config
 
     cfg = RunConfig(env=task, seeds=4, num_envs=4, steps=4 * steps * 100, chunk_steps=4 * steps,

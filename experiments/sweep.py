@@ -143,7 +143,7 @@ def run_cells(cells, opts: dict, passthrough: list[str], out: Path, log=print) -
 # ---------------------------------------------------------------------------- results
 def load_cell(path: Path) -> dict | None:
     """A cell's per-seed episode series and final figures (None if not run)."""
-    from shrl_jax.runner import read_metrics
+    from shrl_jax.run_files import read_metrics
 
     if not (path / "metrics.csv").exists():
         return None
@@ -172,10 +172,10 @@ def load_cell(path: Path) -> dict | None:
 
 
 def _mean_ci(values) -> tuple[float, float]:
-    from shrl_jax.runner import _ci95
+    from shrl_jax.run_files import ci95
 
     x = np.asarray(list(values), float)
-    return (float(x.mean()) if len(x) else float("nan")), _ci95(x)
+    return (float(x.mean()) if len(x) else float("nan")), ci95(x)
 
 
 def plot_figure3(cells: dict, envs, algos, path: Path, title: str) -> None:
@@ -213,7 +213,7 @@ def plot_figure3(cells: dict, envs, algos, path: Path, title: str) -> None:
 def _binned(m: dict, col: str, bins: int = 50):
     """Per seed, the mean of `col` over episodes in each env-step bin; then mean and
     95% CI over seeds."""
-    from shrl_jax.runner import _ci95
+    from shrl_jax.run_files import ci95
 
     edges = np.linspace(0, m["env_steps"].max(), bins + 1)
     seeds = np.unique(m["seed"])
@@ -225,7 +225,7 @@ def _binned(m: dict, col: str, bins: int = 50):
             if sel.any():
                 vals.append(m[col][sel].mean())
         if vals:
-            mu, ci = float(np.mean(vals)), _ci95(np.asarray(vals))
+            mu, ci = float(np.mean(vals)), ci95(np.asarray(vals))
             xs.append(b)
             mus.append(mu)
             los.append(mu - ci)

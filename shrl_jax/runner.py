@@ -1,10 +1,8 @@
 """The host side of a run: a Python loop over jitted chunks, sharded over seeds.
 
 Between chunks it prints a progress line (env steps/s, compile time apart), appends the
-finished episodes to metrics.csv and saves an orbax checkpoint (the latest few kept). The
-seed axis is sharded over `jax.devices()` with `shard_map` (seeds are independent, so each
-device steps its own seeds with no communication); with several hosts after
-`jax.distributed.initialize()` the same code runs and only process 0 writes files.
+finished episodes to the run's files (`shrl_jax.run_files`) and saves an orbax checkpoint
+(the latest few kept). The seed axis is sharded over the devices (`shrl_jax.sharding`).
 
 A run directory:
 
@@ -23,9 +21,7 @@ uninterrupted one (wall_time_s aside).
 
 from __future__ import annotations
 
-import csv
 import json
-import math
 import os
 import time
 from pathlib import Path
@@ -36,49 +32,20 @@ import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from shrl_jax import configs, loop
 from shrl_jax.registry import RunConfig, make_env, make_train, seed_keys
-from shrl_jax.watchdog import Watchdog
-
-CSV_COLUMNS = (
-    "seed",
-    "env",
-    "env_steps",
-    "episode_return",
-    "episode_cost",
-    "episode_cost_continuous",
-    "episode_length",
-    "wall_time_s",
+from shrl_jax.run_files import (
+    CSV_COLUMNS,
+    atomic_write,
+    diagnostic_keys,
+    diagnostic_rows,
+    episode_rows,
+    plot_curve,
+    read_metrics,
+    summarize,
+    truncate_metrics,
 )
-SUMMARY_LAST_EPISODES = 10
-
-
-def is_writer() -> bool:
-    return jax.process_index() == 0
-
-
-def seed_mesh(num_seeds: int) -> jax.sharding.Mesh:
-    """A 1-d mesh over the most devices that divide the seeds evenly."""
-    devices = jax.devices()
-    n = max(d for d in range(1, len(devices) + 1) if num_seeds % d == 0)
-    return jax.make_mesh(
-        (n,), ("seed",), (jax.sharding.AxisType.Auto,), devices=devices[:n]
-    )
-
-
-def sharded_chunk(trainer, mesh: jax.sharding.Mesh):
-    """trainer.chunk jitted with its seed axis split over `mesh` (no cross-device traffic)."""
-    return jax.jit(
-        jax.shard_map(
-            trainer.chunk,
-            mesh=mesh,
-            in_specs=(P("seed"), P()),
-            out_specs=(P("seed"), P("seed")),
-            check_vma=False,
-        ),
-        donate_argnums=0,
-    )
-
+from shrl_jax.sharding import is_writer, seed_mesh, sharded_chunk
+from shrl_jax.watchdog import Watchdog
 
 def _key_to_data(tree):
     return jax.tree.map(
@@ -101,181 +68,6 @@ def _data_to_key(tree, template):
         tree,
         template,
     )
-
-
-def _fmt(v: float) -> str:
-    return f"{float(v):.9g}"
-
-
-def episode_rows(
-    metrics: dict, cfg: RunConfig, t0: int, chunk_start_s: float, chunk_s: float
-) -> list[list]:
-    """Rows of metrics.csv for the episodes that ended in a chunk (metrics [seed, step, env])."""
-    done = np.asarray(metrics["episode/done"])
-    rows = []
-    n_steps = done.shape[1]
-    ret, cost = (
-        np.asarray(metrics["episode/return"]),
-        np.asarray(metrics["episode/cost"]),
-    )
-    cost_c = np.asarray(metrics["episode/cost_continuous"])
-    length = np.asarray(metrics["episode/length"])
-    for step in range(n_steps):
-        seeds, envs = np.nonzero(done[:, step, :] > 0)
-        if not len(seeds):
-            continue
-        env_steps = (t0 + step + 1) * cfg.num_envs
-        wall = chunk_start_s + chunk_s * (step + 1) / n_steps
-        for s, e in zip(seeds, envs):
-            rows.append(
-                [
-                    cfg.seed + int(s),
-                    int(e),
-                    env_steps,
-                    _fmt(ret[s, step, e]),
-                    _fmt(cost[s, step, e]),
-                    _fmt(cost_c[s, step, e]),
-                    int(length[s, step, e]),
-                    f"{wall:.3f}",
-                ]
-            )
-    return rows
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-def _truncate_metrics(path: Path, max_env_steps: int) -> None:
-    """Keeps the complete rows up to max_env_steps (rows after the checkpoint are redone).
-
-    Works for metrics.csv and train_metrics.csv: both have env_steps in column 2 of a
-    header that fixes the number of columns.
-    """
-    if not path.exists():
-        return
-    with path.open() as f:
-        lines = f.read().split("\n")
-    header = lines[0]
-    keep = [header]
-    n_cols = len(header.split(","))
-    for line in lines[1:]:
-        parts = line.split(",")
-        if len(parts) == n_cols and int(parts[2]) <= max_env_steps:
-            keep.append(line)
-    _atomic_write(path, "\n".join(keep) + "\n")
-
-
-def diagnostic_keys(metrics: dict) -> list[str]:
-    """The non-episode metrics of a chunk (train/, loss/, safety/, ...), sorted."""
-    return sorted(k for k in metrics if not k.startswith("episode/"))
-
-
-def diagnostic_rows(
-    metrics: dict, keys: list[str], cfg: RunConfig, t_end: int, steps: int
-) -> list[list]:
-    """One train_metrics.csv row per seed: the means over the chunk's `steps` real steps.
-
-    Update-time metrics are zero on steps without an update (warm-up, TRPO's rollout
-    steps, HIRO's high level between decisions) and must not be diluted by them: a
-    `loss/*` metric is averaged over its non-zero steps; where the algorithm reports
-    `train/updates` (1 on steps with an update), a metric that is zero on every step
-    without one is averaged over the update steps, unless it is one of the env-step
-    metrics (`loop.is_env_step_metric`: reward, env health, the shield's), which
-    can be zero between updates by chance (safe-TRPO's `safety/box_infeasible` was
-    inflated that way).
-    """
-    rows = []
-    n_seeds = np.asarray(metrics[keys[0]]).shape[0] if keys else 0
-    for s in range(n_seeds):
-        row = [cfg.seed + s, math.ceil(t_end / cfg.chunk_iterations), t_end * cfg.num_envs]
-        per_step = {
-            k: np.asarray(metrics[k])[s, :steps].reshape(steps, -1).mean(axis=1)
-            for k in keys
-        }
-        updates = per_step.get("train/updates")
-        for k in keys:
-            v = per_step[k]
-            if k.startswith("loss/"):
-                v = v[v != 0]
-            elif (updates is not None and k != "train/updates"
-                  and not loop.is_env_step_metric(k)):
-                idle = updates == 0
-                if idle.any() and (~idle).any() and not np.any(v[idle]):
-                    v = v[~idle]
-            row.append(_fmt(v.mean()) if v.size else "0")
-        rows.append(row)
-    return rows
-
-
-def read_metrics(path: Path) -> dict[str, np.ndarray]:
-    with Path(path).open() as f:
-        rows = list(csv.DictReader(f))
-    return {c: np.array([float(r[c]) for r in rows]) for c in CSV_COLUMNS}
-
-
-def _ci95(x: np.ndarray) -> float:
-    if len(x) < 2:
-        return 0.0
-    from scipy import stats
-
-    return float(stats.t.ppf(0.975, len(x) - 1) * np.std(x, ddof=1) / math.sqrt(len(x)))
-
-
-def summarize(m: dict[str, np.ndarray], last: int = SUMMARY_LAST_EPISODES) -> dict:
-    """Per seed the mean of its last `last` episodes; then the mean and 95% CI over seeds."""
-    out = {}
-    seeds = np.unique(m["seed"])
-    for col in ("episode_return", "episode_cost", "episode_cost_continuous"):
-        per_seed = []
-        for s in seeds:
-            mask = m["seed"] == s
-            per_seed.append(np.mean(m[col][mask][-last:]))
-        per_seed = np.array(per_seed)
-        out[f"final_{col}"] = float(per_seed.mean()) if len(per_seed) else float("nan")
-        out[f"final_{col}_ci95"] = _ci95(per_seed)
-    out["episodes"] = len(m["seed"])
-    return out
-
-
-def plot_curve(m: dict[str, np.ndarray], path: Path, title: str) -> None:
-    """Return and cost vs env steps: mean over seeds (of each seed's episodes) and 95% CI."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    steps = np.unique(m["env_steps"])
-    seeds = np.unique(m["seed"])
-    for ax, col, label in zip(
-        axes, ("episode_return", "episode_cost"), ("return", "cost")
-    ):
-        mean, lo, hi = [], [], []
-        for st in steps:
-            at = m["env_steps"] == st
-            per_seed = np.array(
-                [
-                    m[col][at & (m["seed"] == s)].mean()
-                    for s in seeds
-                    if np.any(at & (m["seed"] == s))
-                ]
-            )
-            mu, ci = per_seed.mean(), _ci95(per_seed)
-            mean.append(mu)
-            lo.append(mu - ci)
-            hi.append(mu + ci)
-        ax.plot(steps, mean, lw=1.5)
-        ax.fill_between(steps, lo, hi, alpha=0.3)
-        ax.set_xlabel("env steps per seed")
-        ax.set_ylabel(f"episode {label}")
-        ax.grid(alpha=0.3)
-    fig.suptitle(f"{title} ({len(seeds)} seeds, mean and 95% CI)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
 
 
 class Run:
@@ -366,8 +158,8 @@ class Run:
         if resume and self.ckpt.latest_step() is not None:
             state, t, train_s = self._restore(keys)
             if is_writer():
-                _truncate_metrics(metrics_path, t * cfg.num_envs)
-                _truncate_metrics(diag_path, t * cfg.num_envs)
+                truncate_metrics(metrics_path, t * cfg.num_envs)
+                truncate_metrics(diag_path, t * cfg.num_envs)
             self.log(
                 f"resumed from checkpoint {self.ckpt.latest_step()} at "
                 f"{t * cfg.num_envs:,} env steps per seed"
@@ -376,7 +168,7 @@ class Run:
             state = self._init(keys)
             t, train_s = 0, 0.0
             if is_writer():
-                _atomic_write(metrics_path, ",".join(CSV_COLUMNS) + "\n")
+                atomic_write(metrics_path, ",".join(CSV_COLUMNS) + "\n")
 
         t_compile = time.perf_counter()
         # A compile has its own bound and does not feed the chunks' adaptive deadline.
@@ -407,7 +199,7 @@ class Run:
             diag = diagnostic_rows(metrics, keys, cfg, t + done_steps, done_steps)
             if is_writer():
                 if not diag_path.exists():
-                    _atomic_write(
+                    atomic_write(
                         diag_path, ",".join(["seed", "chunk", "env_steps", *keys]) + "\n"
                     )
                 for path, lines in ((metrics_path, rows), (diag_path, diag)):
@@ -473,21 +265,7 @@ class Run:
                     m, self.out / "curve.png", f"{cfg.algo} on {cfg.env} ({cfg.preset})"
                 )
             summary["complete"] = True
-            _atomic_write(
+            atomic_write(
                 self.out / "summary.json", json.dumps(summary, indent=2) + "\n"
             )
         return summary
-
-
-def write_config(cfg: RunConfig, out_dir: Path) -> None:
-    if is_writer():
-        _atomic_write(
-            Path(out_dir) / "config.json",
-            json.dumps(configs.to_dict(cfg), indent=2) + "\n",
-        )
-
-
-def read_config(out_dir: Path) -> RunConfig:
-    return configs.from_dict(
-        RunConfig, json.loads((Path(out_dir) / "config.json").read_text())
-    )

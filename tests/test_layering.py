@@ -18,7 +18,8 @@ SHRL_LAYERS = (
     ("safety.shield",),
     ("td3",),  # algorithms, each importing only what lies below it
     ("hiro", "trpo"),
-    ("registry",),  # alone knows every algorithm
+    ("registry", "sharding"),  # alone knows every algorithm; seeds over devices
+    ("run_files",),  # a run directory's files
     ("runner",),  # the host side of a run
 )
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from shrl_jax.registry import RunConfig
-from shrl_jax.runner import diagnostic_keys, diagnostic_rows
+from shrl_jax.run_files import diagnostic_keys, diagnostic_rows
 
 
 def test_update_metrics_are_averaged_over_update_steps_only():

@@ -141,7 +141,7 @@ def trainer_speed(
 
         from shrl_jax.safety import shield as shield_lib
         from shrl_jax.registry import make_env, make_train, seed_keys
-        from shrl_jax.runner import seed_mesh, sharded_chunk
+        from shrl_jax.sharding import seed_mesh, sharded_chunk
 
         hits = []
         jax.monitoring.register_event_listener(
