@@ -11,6 +11,8 @@ import difflib
 import sys
 
 _TRUE, _FALSE = ("true", "1", "yes"), ("false", "0", "no")
+HELP_WORDS = ("help", "--help", "-h")
+"""Any of these words prints every option with its doc instead of running."""
 
 
 def _convert(key: str, value: str, default):
@@ -44,7 +46,7 @@ def parse_overrides(argv: list[str], defaults: dict, docs: dict,
     cfg = dict(defaults)
     choices = choices or {}
     for arg in argv:
-        if arg in ("help", "--help", "-h"):
+        if arg in HELP_WORDS:
             for k, v in cfg.items():
                 print(f"{k}={v}  # {docs[k]}")
             sys.exit(0)

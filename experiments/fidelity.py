@@ -1,6 +1,6 @@
 """Replays the reference's recorded episodes (tests/data) in the MJX envs and scores the match.
 
-    python -m experiments.fidelity            # table of per-sequence errors, preset bsg14
+    python -m experiments.fidelity [tasks=ball_run,car_run]   # per-sequence errors, bsg14
 
 Each episode starts from the reference's own spawn (position, and for the car its steering
 angles), runs the same actions, and is compared on the path length (sum of per-step xy
@@ -85,7 +85,11 @@ def score(env, replay, rec, model=None) -> dict:
 
 
 def main(argv: list[str]) -> int:
-    tasks = argv or list(TASK_NAMES)
+    from experiments.cli import parse_overrides
+
+    cfg = parse_overrides(argv, {"tasks": ",".join(TASK_NAMES)},
+                          {"tasks": "comma-separated tasks to replay"})
+    tasks = [t for t in cfg["tasks"].split(",") if t]
     for task in tasks:
         if task not in TASK_NAMES:
             print(f"error: unknown task {task!r}; valid: {', '.join(TASK_NAMES)}", file=sys.stderr)

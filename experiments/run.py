@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 from envs_mjx import ENV_NAMES, PRESET_NAMES
-from experiments.cli import parse_overrides
+from experiments.cli import HELP_WORDS, parse_overrides
 from shrl_jax import configs
 from shrl_jax.probe_envs import PROBE_NAMES
 from shrl_jax.registry import (
@@ -31,7 +31,6 @@ from shrl_jax.registry import (
     validate,
 )
 
-HELP_WORDS = ("help", "--help", "-h")
 SIGNED_KEYS = ("safety.threshold",)
 """Options that may be negative (a threshold h < 0 keeps a margin from the wall)."""
 RUNS_DIR = "runs"
@@ -73,7 +72,7 @@ def default_dir(cfg: RunConfig) -> Path:
 def latest_incomplete(cfg: RunConfig) -> Path:
     """The newest unfinished default run directory of this env, algo and seed.
 
-    So that `resume=true` works without out= (e.g. when `experiments.launch --retries`
+    So that `resume=true` works without out= (e.g. when `experiments.launch retries=N`
     restarts a default run that the watchdog ended as hung).
     """
     pattern = f"{cfg.env}__{cfg.algo}__{cfg.seed}__*"

@@ -116,9 +116,9 @@ def run_cells(cells, opts: dict, passthrough: list[str], out: Path, log=print) -
             words = cell_args(env, algo, opts, passthrough) + [f"out={path}"]
             if (path / "config.json").exists():
                 words.append("resume=true")
-            cmd = [sys.executable, "-m", "experiments.launch", "--cores", str(core),
-                   "--timeout", str(opts["cell_timeout"]), "--retries", "2",
-                   "--retry-append", "resume=true", "--",
+            cmd = [sys.executable, "-m", "experiments.launch", f"cores={core}",
+                   f"timeout={opts['cell_timeout']}", "retries=2",
+                   "retry_append=resume=true", "--",
                    sys.executable, "-m", "experiments.run", *words]
             path.mkdir(parents=True, exist_ok=True)
             logf = (out / f"{env}__{algo}.log").open("a")

@@ -99,14 +99,7 @@ def validate(cfg: RunConfig) -> None:
         )
     if cfg.algo not in ALGOS:
         raise ValueError(f"unknown algo {cfg.algo!r}; valid: {', '.join(ALGOS)}")
-    if shield_lib.is_safe(cfg.algo):
-        import envs_mjx
-
-        if cfg.env not in envs_mjx.ENV_NAMES:
-            raise ValueError(
-                f"algo={cfg.algo} needs a task with a cost model, got env={cfg.env}; "
-                f"valid: {', '.join(envs_mjx.ENV_NAMES)}"
-            )
+    shield_lib.check_task(cfg.algo, cfg.env)
     shield_lib.validate(cfg.safety)
     spec = get_algo(cfg.algo)
     spec.validate(cfg.loop, getattr(cfg, spec.name))

@@ -94,8 +94,8 @@ def test_launcher_restarts_a_hung_command_with_resume(tmp_path):
         f"sys.exit(0 if 'resume=true' in sys.argv else {HANG_EXIT_CODE})\n"
     )
     out = subprocess.run(
-        [sys.executable, "-m", "experiments.launch", "--retries", "2", "--retry-append",
-         "resume=true", "--", sys.executable, str(script), "out=x"],
+        [sys.executable, "-m", "experiments.launch", "retries=2", "retry_append=resume=true",
+         "--", sys.executable, str(script), "out=x"],
         capture_output=True, text=True, timeout=60,
     )
     assert out.returncode == 0, out.stderr

@@ -9,14 +9,14 @@ from experiments.bench.envs import bench_envs
 from experiments.bench.report import BENCH_FILE, write_section
 from experiments.bench.safety import bench_safety
 from experiments.bench.trainers import bench_trainers
-from experiments.cli import parse_overrides
+from experiments.cli import HELP_WORDS, parse_overrides
 
 SECTIONS = {"safety": bench_safety, "envs": bench_envs, "trainers": bench_trainers}
 TARGETS = (*SECTIONS, "all")
 
 
 def main(argv: list[str]) -> int:
-    targets = [a for a in argv if "=" not in a and a not in ("help", "--help", "-h")]
+    targets = [a for a in argv if "=" not in a and a not in HELP_WORDS]
     for t in targets:
         if t not in TARGETS:
             print(f"error: unknown benchmark {t!r}; valid: {', '.join(TARGETS)}",

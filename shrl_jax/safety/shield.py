@@ -147,6 +147,17 @@ class Shield(NamedTuple):
         }
 
 
+def check_task(algo: str, env_name: str) -> None:
+    """Raises ValueError for a safe algorithm on an env without a cost model (the probes)."""
+    import envs_mjx
+
+    if is_safe(algo) and env_name not in envs_mjx.ENV_NAMES:
+        raise ValueError(
+            f"algo={algo} needs a task with a cost model, got env={env_name}; "
+            f"valid: {', '.join(envs_mjx.ENV_NAMES)}"
+        )
+
+
 def make_shield(cfg, env, log=None) -> Shield:
     """The shield of a run config: enabled for `safe_*` algorithms, else disabled.
 
@@ -154,14 +165,9 @@ def make_shield(cfg, env, log=None) -> Shield:
     """
     if not is_safe(cfg.algo):
         return Shield.disabled(env.action_size)
-    import envs_mjx
     from shrl_jax.safety.cost_training import load_or_train
 
-    if cfg.env not in envs_mjx.ENV_NAMES:
-        raise ValueError(
-            f"algo={cfg.algo} needs a task with constraints, got env={cfg.env}; "
-            f"valid: {', '.join(envs_mjx.ENV_NAMES)}"
-        )
+    check_task(cfg.algo, cfg.env)
     trained = load_or_train(
         cfg.env,
         cfg.preset,
