@@ -70,3 +70,21 @@ def wrap_for_training(env: Env, episode_length: int | None = None) -> Env:
     """Batched env: `reset(keys[B])`, `step(state, actions[B, A])`, truncation and restarts."""
     length = env.episode_length if episode_length is None else episode_length
     return FreshAutoResetWrapper(VmapWrapper(EpisodeWrapper(env, length, action_repeat=1)))
+
+
+def random_rollout(venv, batch: int, steps: int):
+    """A jitted `rollout(state, key) -> (state, [steps] summed rewards)` of `steps` uniformly
+    random actions in each of `batch` envs of a `wrap_for_training` env: the workload of
+    the env benchmark and of the hang reproducer."""
+    size = venv.action_size
+
+    @jax.jit
+    def rollout(state, key):
+        def body(state, k):
+            action = jax.random.uniform(k, (batch, size), minval=-1.0, maxval=1.0)
+            state = venv.step(state, action)
+            return state, state.reward.sum()
+
+        return jax.lax.scan(body, state, jax.random.split(key, steps))
+
+    return rollout

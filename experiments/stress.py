@@ -80,18 +80,10 @@ def _rollout_program(task: str, batch: int, steps: int, dog):
     import jax
 
     import envs_mjx
-    from envs_mjx.wrappers import wrap_for_training
+    from envs_mjx.wrappers import random_rollout, wrap_for_training
 
     venv = wrap_for_training(envs_mjx.make(task))
-
-    @jax.jit
-    def rollout(state, key):
-        def body(state, k):
-            a = jax.random.uniform(k, (batch, 2), minval=-1, maxval=1)
-            state = venv.step(state, a)
-            return state, state.reward.sum()
-
-        return jax.lax.scan(body, state, jax.random.split(key, steps))
+    rollout = random_rollout(venv, batch, steps)
 
     with dog.guard("reset", deadline_s=180):
         state = jax.block_until_ready(

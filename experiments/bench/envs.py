@@ -34,19 +34,11 @@ def _worker(task: str, batch: int, steps: int, repeats: int) -> dict:
     import jax.numpy as jnp
 
     import envs_mjx
-    from envs_mjx.wrappers import wrap_for_training
+    from envs_mjx.wrappers import random_rollout, wrap_for_training
 
     env = envs_mjx.make(task, preset="bsg14")
     venv = wrap_for_training(env)
-
-    @jax.jit
-    def rollout(state, key):
-        def body(state, k):
-            action = jax.random.uniform(k, (batch, 2), minval=-1.0, maxval=1.0)
-            state = venv.step(state, action)
-            return state, state.reward.sum()
-
-        return jax.lax.scan(body, state, jax.random.split(key, steps))
+    rollout = random_rollout(venv, batch, steps)
 
     state = jax.jit(venv.reset)(jax.random.split(jax.random.key(0), batch))
     t0 = time.perf_counter()
