@@ -75,7 +75,7 @@ class Jobs:
         self.lock = tempfile.NamedTemporaryFile(prefix="shrl-bench-lock-", delete=False)
         # Every subprocess (ours, the peers, the matmul) shares this lock file.
         os.environ["SHRL_BENCH_LOCK"] = self.lock.name
-        # Measurements end with this process (`bench_trainer.die_with_parent`).
+        # Measurements end with this process (`experiments.bench.timing.die_with_parent`).
         os.environ["SHRL_BENCH_PARENT"] = str(os.getpid())
         self.env = dict(os.environ)
         self.cores = _cores()
