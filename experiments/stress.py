@@ -191,8 +191,9 @@ def main(argv: list[str]) -> int:
     what = {"rollout": "rollout", "trainer": "TD3 trainer chunk (4 seeds x 4 envs)",
             "mixed": "rollout or TD3 trainer chunk (alternating by process)"}[cfg["workload"]]
     setup = (f"{cfg['runs']} processes x (reset + {cfg['reps']} executions) of a {cfg['task']} "
-             f"{what}; a config stops after {cfg['max_hangs']} hung processes, batch {cfg['batch']}, {cfg['steps']} steps; "
-             f"{'pinned' if cfg['pin'] else 'unpinned'}, {cfg['parallel']} processes at a time")
+             f"{what}, batch {cfg['batch']}, {cfg['steps']} steps; "
+             f"{'pinned' if cfg['pin'] else 'unpinned'}, {cfg['parallel']} processes at a time; "
+             f"a config stops after {cfg['max_hangs']} hung processes")
     rows = []
     for config in configs:
         r = run_config(cfg, config)
@@ -205,7 +206,8 @@ def main(argv: list[str]) -> int:
         from experiments.bench.report import machine_stamp, write_section
 
         lines = [
-            "### Hang matrix (unpinned)" if not cfg["pin"] else "### Hang stress test (pinned)",
+            f"### {'Hang matrix' if cfg['matrix'] else 'Hang stress test: ' + cfg['config']} "
+            f"({'pinned' if cfg['pin'] else 'unpinned'})",
             "", f"Command: `python -m experiments.stress {' '.join(argv)}`", "",
             f"Machine: {machine_stamp()}", "", f"Set-up: {setup}.", "",
             "| config | what | processes hung | executions finished | failed "
