@@ -101,26 +101,3 @@ def use_native_linalg() -> bool:
 
 
 use_native_linalg()
-
-
-def use_every_core() -> int:
-    """One XLA CPU device per core this process may use, unless the user chose a count.
-
-    XLA runs one program per device, so a run whose seeds are sharded over the devices
-    (shrl_jax.runner) keeps every core busy; on one device a batched MJX program keeps
-    about 1.2 cores busy. Must run before JAX starts its backend; a count set by
-    `--xla_force_host_platform_device_count` in XLA_FLAGS, by JAX_NUM_CPU_DEVICES or by
-    `jax.config` wins. Returns the device count it set (0: it left the count alone).
-    """
-    import jax
-    from jax._src import xla_bridge
-
-    if (
-        "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "")
-        or jax.config.jax_num_cpu_devices >= 0
-        or xla_bridge.backends_are_initialized()
-    ):
-        return 0
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    jax.config.update("jax_num_cpu_devices", max(1, cores or 1))
-    return max(1, cores or 1)

@@ -6,8 +6,10 @@ Importing this package sets up JAX for every script and the processes they start
   `.jax_cache` at the top of a source checkout (where the Makefile and the tests put it too),
   else ~/.cache/shrl_jax/xla;
 - one XLA CPU device per usable core, so a run's seeds are spread over every core
-  (`envs_mjx._runtime.use_every_core`; a device count the user set wins);
-- linear algebra that cannot wedge XLA's CPU thread pool (`envs_mjx._runtime`).
+  (`use_every_core`; a device count the user set wins).
+Only jax is imported here, not the envs: a supervisor or a peer's worker that runs no JAX
+program pays no more. Whatever steps the envs imports envs_mjx or shrl_jax, which set up
+linear algebra that cannot wedge XLA's CPU thread pool (`envs_mjx._runtime`).
 """
 
 import os
@@ -21,6 +23,30 @@ os.environ.setdefault(
 )
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 
-from envs_mjx import _runtime  # noqa: E402
 
-_runtime.use_every_core()
+
+def use_every_core() -> int:
+    """One XLA CPU device per core this process may use, unless the user chose a count.
+
+    XLA runs one program per device, so a run whose seeds are sharded over the devices
+    (shrl_jax.sharding) keeps every core busy; on one device a batched MJX program keeps
+    about 1.2 cores busy. Must run before JAX starts its backend; a count set by
+    `--xla_force_host_platform_device_count` in XLA_FLAGS, by JAX_NUM_CPU_DEVICES or by
+    `jax.config` wins. Returns the device count it set (0: it left the count alone).
+    """
+    import jax
+    from jax._src import xla_bridge
+
+    if (
+        "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "")
+        or jax.config.jax_num_cpu_devices >= 0
+        or xla_bridge.backends_are_initialized()
+    ):
+        return 0
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    count = max(1, cores or 1)
+    jax.config.update("jax_num_cpu_devices", count)
+    return count
+
+
+use_every_core()

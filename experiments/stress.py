@@ -19,6 +19,7 @@ import os
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 
 from experiments.cli import parse_overrides
@@ -130,20 +131,24 @@ def run_config(cfg: dict, config: str) -> dict:
     for key in ("SHRL_LAPACK", "XLA_FLAGS", "JAX_CPU_ENABLE_ASYNC_DISPATCH"):
         env.pop(key, None)
     env.update(CONFIGS[config][0])
-    running: list[tuple[subprocess.Popen, float, str]] = []
+    running: list[tuple[subprocess.Popen, object, float, str]] = []
     out = {"config": config, "ok": 0, "hang": 0, "error": 0, "executions": 0,
            "speed": {"rollout": [], "trainer": []}}
     started, t0 = 0, time.time()
 
-    def finish(proc, kind, status):
+    def finish(proc, err, kind, status):
+        # stdout holds a few short lines; stderr went to a file, so that a chatty child can
+        # never fill a pipe and stall as if it hung.
         text = proc.stdout.read()
         out["executions"] += text.count("done ")
         for line in text.splitlines():
             if line.startswith("speed "):
                 out["speed"][kind].append(float(line.split()[1]))
         out[status] += 1
+        err.seek(0)
         if status == "error":
-            print(proc.stderr.read()[-2000:], file=sys.stderr)
+            print(err.read().decode(errors="replace")[-2000:], file=sys.stderr)
+        err.close()
 
     while (started < cfg["runs"] and out["hang"] < cfg["max_hangs"]) or running:
         while (started < cfg["runs"] and out["hang"] < cfg["max_hangs"]
@@ -157,20 +162,20 @@ def run_config(cfg: dict, config: str) -> dict:
                    str(cfg["batch"]), str(steps), str(cfg["reps"])]
             if cfg["pin"]:
                 cmd = ["taskset", "-c", str(cores[started % len(cores)]), *cmd]
-            proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE,
-                                    stderr=subprocess.PIPE, text=True)
-            running.append((proc, time.time(), kind))
+            err = tempfile.TemporaryFile()
+            proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=err, text=True)
+            running.append((proc, err, time.time(), kind))
             started += 1
         time.sleep(0.2)
         for item in list(running):
-            proc, start, kind = item
+            proc, err, start, kind = item
             if proc.poll() is None and time.time() - start > cfg["timeout"]:
                 proc.kill()
                 proc.wait()
-                finish(proc, kind, "hang")
+                finish(proc, err, kind, "hang")
                 running.remove(item)
             elif proc.poll() is not None:
-                finish(proc, kind, {0: "ok", HANG_EXIT_CODE: "hang"}.get(proc.returncode,
+                finish(proc, err, kind, {0: "ok", HANG_EXIT_CODE: "hang"}.get(proc.returncode,
                                                                          "error"))
                 running.remove(item)
     out["started"], out["elapsed_s"] = started, time.time() - t0

@@ -1,5 +1,5 @@
 """Seeds over devices: the seed axis of a run's state is split over a 1-d mesh of the
-devices (one XLA CPU device per core by default, see `envs_mjx._runtime.use_every_core`)
+devices (one XLA CPU device per core by default, see `experiments.use_every_core`)
 with `shard_map`; seeds are independent, so no device talks to another. With several hosts
 after `jax.distributed.initialize()` the same code runs and only process 0 writes files."""
 
