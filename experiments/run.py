@@ -19,14 +19,14 @@ import sys
 import time
 from pathlib import Path
 
-from envs_mjx import ENV_NAMES, PRESET_NAMES
+from envs_mjx import PRESET_NAMES
 from experiments.cli import HELP_WORDS, parse_overrides
 from shrl_jax import configs
-from shrl_jax.probe_envs import PROBE_NAMES
 from shrl_jax.registry import (
     ALGOS,
     RUN_CONTROL_FIELDS,
     RunConfig,
+    env_names,
     run_defaults,
     validate,
 )
@@ -46,7 +46,7 @@ def parse(argv: list[str]) -> tuple[RunConfig, set[str], bool]:
     want_help = any(a in HELP_WORDS for a in argv)
     argv = [a for a in argv if a not in HELP_WORDS]
     values, docs = configs.flatten(RunConfig())
-    choices = {"env": (*ENV_NAMES, *PROBE_NAMES), "algo": ALGOS, "preset": PRESET_NAMES}
+    choices = {"env": env_names(), "algo": ALGOS, "preset": PRESET_NAMES}
     parsed = parse_overrides(argv, values, docs, choices, signed=SIGNED_KEYS)
     given = {a.partition("=")[0] for a in argv}
     # algo= picks the algorithm's defaults for the env (e.g. TRPO's many envs per

@@ -65,9 +65,9 @@ def _trainer_program(task: str, steps: int):
     """A compiled TD3 trainer chunk of 4 seeds x 4 envs, with its first state."""
     import jax
 
+    from shrl_jax.algos.td3 import TD3Config
     from shrl_jax.registry import RunConfig, make_env, make_train, seed_keys
     from shrl_jax.sharding import seed_mesh, sharded_chunk
-    from shrl_jax.td3 import TD3Config
 
     cfg = RunConfig(env=task, seeds=4, num_envs=4, steps=4 * steps * 100, chunk_steps=4 * steps,
                     td3=TD3Config(warmup_steps=64, batch_size=128))

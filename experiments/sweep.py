@@ -363,14 +363,13 @@ def parse(argv: list[str]) -> tuple[dict, list[str]]:
     own = [a for a in argv if a.partition("=")[0] in DEFAULTS or a in ("help", "-h", "--help")]
     rest = [a for a in argv if a not in own]
     opts = parse_overrides(own, DEFAULTS, DOCS)
-    from envs_mjx import ENV_NAMES, PRESET_NAMES
-    from shrl_jax.probe_envs import PROBE_NAMES
-    from shrl_jax.registry import ALGOS
+    from envs_mjx import PRESET_NAMES
+    from shrl_jax.registry import ALGOS, env_names
 
     if opts["preset"] not in PRESET_NAMES:
         raise SystemExit(f"error: unknown preset {opts['preset']!r}; valid: "
                          f"{', '.join(PRESET_NAMES)}")
-    for key, valid in (("algos", ALGOS), ("envs", (*ENV_NAMES, *PROBE_NAMES))):
+    for key, valid in (("algos", ALGOS), ("envs", env_names())):
         for name in opts[key].split(","):
             if name not in valid:
                 raise SystemExit(f"error: unknown {key[:-1]} {name!r} in {key}=; "

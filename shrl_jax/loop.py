@@ -50,23 +50,38 @@ class LoopConfig:
         return math.ceil(self.iterations / self.chunk_iterations)
 
 
+def _no_warmup(config) -> int:
+    return 0
+
+
+def _no_periods(config) -> tuple[int, ...]:
+    return ()
+
+
 class Algorithm(NamedTuple):
     """What an algorithm module exports (as `ALGORITHM`) for the registry; its safe_
     variant is the same algorithm with an enabled shield."""
 
     name: str
-    """The `algo=` name, also the RunConfig field that holds `config`."""
+    """The `algo=` name; the run config holds the algorithm's config under it."""
+    config: type
+    """Its config dataclass (the run config's `<name>.` keys)."""
     make_train: Callable[..., Any]
     """make_train(loop, config, env, shield) -> Trainer."""
     validate: Callable[[LoopConfig, Any], None]
     """validate(loop, config): raises ValueError (one line) for a config it cannot run."""
+    warmup: Callable[[Any], int] = _no_warmup
+    """warmup(config): env steps per seed before its first update (random actions)."""
+    periods: Callable[[Any], tuple[int, ...]] = _no_periods
+    """periods(config): its update periods in trainer steps (a whole number of each
+    makes a chunk that any other chunk of the run costs the same as)."""
 
 
 class Trainer(NamedTuple):
     cfg: LoopConfig
     """The loop config."""
     algo: Any
-    """The algorithm object (e.g. `shrl_jax.td3.TD3`), for tests and benchmarks."""
+    """The algorithm object (e.g. `shrl_jax.algos.td3.TD3`), for tests and benchmarks."""
     init: Callable[[jax.Array], Any]
     """init(key) -> one seed's state (vmap it over seed keys)."""
     step: Callable[[Any, jax.Array], tuple[Any, dict]]

@@ -11,7 +11,7 @@ from __future__ import annotations
 _TRPO_CHUNK = 16 * 128 * 20
 _TRPO = {"num_envs": 16, "trpo.rollout_steps": 128, "chunk_steps": _TRPO_CHUNK}
 
-# HIRO: the goal range follows the agent's reach per window of c = 10 steps (shrl_jax.hiro);
+# HIRO: the goal range follows the agent's reach per window of c = 10 steps (shrl_jax.algos.hiro);
 # ball_run reaches a return of ~1,000 in 15-20k steps, 150k is the measured run; the car
 # runs the paper's length (~2,000 episodes of 500 steps).
 _HIRO_BALL = {"steps": 150_000, "num_envs": 1, "hiro.goal_range": 0.3}

@@ -1,5 +1,5 @@
-"""The registry on top of the algorithms: the run config, every algorithm by name, the env
-of a run, and `make_train`.
+"""The registry on top of the algorithms: every algorithm and env by name, the run config
+built from them, and `make_train`.
 
     trainer = make_train(cfg, env)
     state = jax.vmap(trainer.init)(keys)                 # per-seed states stacked over seeds
@@ -7,33 +7,70 @@ of a run, and `make_train`.
     state, metrics = trainer.train(keys)                # the whole run in one scan (tests)
 
 Each algorithm module exports `ALGORITHM` (`shrl_jax.loop.Algorithm`) and never imports
-this module; `safe_x` is `x` with an enabled `shrl_jax.safety.shield.Shield` between its policy
-and the env. Adding an algorithm: its module, its config field on RunConfig, and its
-`ALGORITHM` in `ALGORITHMS` below.
+this module; `safe_x` is `x` with an enabled `shrl_jax.safety.shield.Shield` between its
+policy and the env. Adding an algorithm is its module and its `ALGORITHM` in `ALGORITHMS`
+below: the run config gets its `<name>.` keys from it.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import os
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
 
-from shrl_jax import hiro, params, td3, trpo
-from shrl_jax.safety import shield as shield_lib
-from shrl_jax.hiro import HIROConfig
+import envs_mjx
+from shrl_jax import params, probe_envs
+from shrl_jax.algos import hiro, td3, trpo
 from shrl_jax.loop import Algorithm, LoopConfig, Trainer
+from shrl_jax.safety import shield as shield_lib
 from shrl_jax.safety.shield import SafetyConfig, Shield
-from shrl_jax.td3 import TD3Config
-from shrl_jax.trpo import TRPOConfig
+
+ALGORITHMS: dict[str, Algorithm] = {
+    a.name: a for a in (td3.ALGORITHM, trpo.ALGORITHM, hiro.ALGORITHM)
+}
+"""Every algorithm by its `algo=` name (without the safe_ prefix)."""
+ALGOS: tuple[str, ...] = tuple(
+    name for base in ALGORITHMS for name in (base, shield_lib.SAFE_PREFIX + base)
+)
+"""Every algorithm name the CLI accepts: each registered one and its safe_ variant."""
+
+# ----------------------------------------------------------------------------- envs
+_ENVS: dict[str, Callable[[str], object]] = {}
+_TEST_ENVS: dict[str, Callable[[str], object]] = {}
+TEST_ENVS_VAR = "SHRL_TEST_ENVS"
+"""Set to 1 (the test suite does) to make the test envs valid `env=` values."""
 
 
+def register_env(name: str, make: Callable[[str], object], test_only: bool = False):
+    """Makes `make(preset) -> brax Env` the env `name`; a test-only env (a probe with
+    known values) is a valid `env=` only where SHRL_TEST_ENVS=1."""
+    (_TEST_ENVS if test_only else _ENVS)[name] = make
+
+
+def env_names() -> tuple[str, ...]:
+    """The valid `env=` values: the tasks, and the test envs where they are enabled."""
+    tests = tuple(_TEST_ENVS) if os.environ.get(TEST_ENVS_VAR) == "1" else ()
+    return (*_ENVS, *tests)
+
+
+for _task in envs_mjx.ENV_NAMES:
+    register_env(_task, functools.partial(envs_mjx.make, _task))
+for _probe in probe_envs.PROBE_NAMES:
+    register_env(_probe, lambda preset, name=_probe: probe_envs.make_probe(name), True)
+
+
+# ---------------------------------------------------------------------- run config
 @dataclasses.dataclass(frozen=True)
-class RunConfig:
-    """One training run: the task, the algorithm, the budget and the seeds."""
+class RunSettings(LoopConfig):
+    """What every run has besides its algorithm's config: the task, the seeds, the
+    loop (`LoopConfig`'s fields), the safety layer, and where it is stored."""
 
     env: str = "ball_run"
-    """Task: ball_circle, ball_run, car_run (or a test probe: probe_bandit, probe_constant)."""
+    """Task: ball_circle, ball_run, car_run."""
     algo: str = "td3"
     """Algorithm: td3, hiro, trpo, or safe_ + one of them (with the safety layer)."""
     preset: str = "original"
@@ -42,12 +79,6 @@ class RunConfig:
     """First seed; the run trains seeds seed, seed+1, ..., seed+seeds-1."""
     seeds: int = 1
     """Number of seeds trained together (vmapped, sharded over devices)."""
-    steps: int = 20_000
-    """Env steps per seed (a multiple of num_envs)."""
-    num_envs: int = 1
-    """Envs stepped per seed in each trainer step."""
-    chunk_steps: int = 5_000
-    """Env steps per seed per jitted chunk (progress, metrics and checkpoint between chunks)."""
     keep_checkpoints: int = 3
     """How many of the latest checkpoints to keep."""
     out: str = ""
@@ -56,32 +87,25 @@ class RunConfig:
     """Continue the run in `out` from its last checkpoint."""
     overwrite: bool = False
     """Replace an existing run directory."""
-    td3: TD3Config = dataclasses.field(default_factory=TD3Config)
-    """TD3 hyperparameters."""
     safety: SafetyConfig = dataclasses.field(default_factory=SafetyConfig)
     """The safety layer of the safe_* algorithms."""
-    trpo: TRPOConfig = dataclasses.field(default_factory=TRPOConfig)
-    """TRPO's hyperparameters (algo=trpo, safe_trpo): trust region, CG, GAE, value fit."""
-    hiro: HIROConfig = dataclasses.field(default_factory=HIROConfig)
-    """HIRO's hyperparameters (algo=hiro, safe_hiro): two TD3 levels, relabelling."""
 
     @property
     def loop(self) -> LoopConfig:
         """The run's length and chunking, what the trainer loop sees of it."""
         return LoopConfig(steps=self.steps, num_envs=self.num_envs, chunk_steps=self.chunk_steps)
 
-    @property
-    def iterations(self) -> int:
-        """Trainer steps per seed."""
-        return self.loop.iterations
 
-    @property
-    def chunk_iterations(self) -> int:
-        return self.loop.chunk_iterations
-
-    @property
-    def num_chunks(self) -> int:
-        return self.loop.num_chunks
+RunConfig = dataclasses.make_dataclass(
+    "RunConfig",
+    [(a.name, a.config, dataclasses.field(default_factory=a.config)) for a in ALGORITHMS.values()],
+    bases=(RunSettings,),
+    frozen=True,
+)
+RunConfig.__module__ = __name__
+RunConfig.__doc__ = (
+    "One training run: `RunSettings` and, under each algorithm's name, its config."
+)
 
 
 # Fields that say where and how a run is stored, not what is trained.
@@ -99,19 +123,12 @@ def validate(cfg: RunConfig) -> None:
         )
     if cfg.algo not in ALGOS:
         raise ValueError(f"unknown algo {cfg.algo!r}; valid: {', '.join(ALGOS)}")
+    if cfg.env not in env_names():
+        raise ValueError(f"unknown env {cfg.env!r}; valid: {', '.join(env_names())}")
     shield_lib.check_task(cfg.algo, cfg.env)
     shield_lib.validate(cfg.safety)
     spec = get_algo(cfg.algo)
     spec.validate(cfg.loop, getattr(cfg, spec.name))
-
-
-ALGORITHMS: dict[str, Algorithm] = {
-    a.name: a for a in (td3.ALGORITHM, trpo.ALGORITHM, hiro.ALGORITHM)
-}
-ALGOS: tuple[str, ...] = tuple(
-    name for base in ALGORITHMS for name in (base, shield_lib.SAFE_PREFIX + base)
-)
-"""Every algorithm name the CLI accepts: each registered one and its safe_ variant."""
 
 
 def get_algo(algo: str) -> Algorithm:
@@ -135,14 +152,11 @@ def make_train(cfg: RunConfig, env, shield: Shield | None = None, log=None) -> T
 
 
 def make_env(cfg: RunConfig):
-    """The env named by cfg.env (a task of envs_mjx, or a probe)."""
-    from shrl_jax.probe_envs import PROBE_NAMES, make_probe
-
-    if cfg.env in PROBE_NAMES:
-        return make_probe(cfg.env)
-    import envs_mjx
-
-    return envs_mjx.make(cfg.env, preset=cfg.preset)
+    """The env named by cfg.env (a brax Env)."""
+    names = env_names()
+    if cfg.env not in names:
+        raise ValueError(f"unknown env {cfg.env!r}; valid: {', '.join(names)}")
+    return {**_ENVS, **_TEST_ENVS}[cfg.env](cfg.preset)
 
 
 def seed_keys(cfg: RunConfig) -> jax.Array:

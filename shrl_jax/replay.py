@@ -55,3 +55,22 @@ def sample(state: ReplayState, key: jax.Array, batch_size: int) -> Any:
     """`batch_size` transitions drawn uniformly (with replacement) from the filled slots."""
     idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(state.size, 1))
     return jax.tree.map(lambda buf: buf[idx], state.data)
+
+
+def add_masked(state: ReplayState, batch: Any, mask: jax.Array):
+    """Writes the rows of `batch` where `mask` is set over the oldest slots, in order.
+
+    The others are scattered out of bounds and dropped, so a fixed-shape batch of
+    windows adds only the windows that ended. Needs capacity >= the batch size.
+    """
+    cap = state.capacity
+    m = mask.astype(jnp.int32)
+    offset = jnp.cumsum(m) - m
+    idx = jnp.where(mask, (state.pos + offset) % cap, cap)
+    data = jax.tree.map(
+        lambda buf, x: buf.at[idx].set(x, mode="drop"), state.data, batch
+    )
+    n = jnp.sum(m)
+    return ReplayState(
+        data=data, pos=(state.pos + n) % cap, size=jnp.minimum(state.size + n, cap)
+    )

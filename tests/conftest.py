@@ -3,6 +3,9 @@ see experiments/__init__.py), so programs compiled once are loaded in later sess
 
 import os
 
+# The probe envs (known values) are valid env= values in the tests and their subprocesses.
+os.environ["SHRL_TEST_ENVS"] = "1"
+
 import experiments  # noqa: F401  isort: skip  sets up JAX (cache, devices) before it starts
 
 import jax  # noqa: E402

@@ -9,7 +9,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments.bench import flops, peers, report, timing, trainer_speed
+from experiments.bench import (
+    flops,
+    peers,
+    report,
+    timing,
+    trainer_speed,
+    trainers_tables,
+)
 from experiments.bench import trainers as bench_trainers
 
 
@@ -198,7 +205,7 @@ def test_render_tables_and_verdicts():
         ],
         "peers": [{"peer": "td3", "env_id": "SafetyBallRun-v0", "runs": peer_runs}],
     }
-    text = bench_trainers.render(res, "test machine")
+    text = trainers_tables.render(res, "test machine")
     # The peer runs 250 env steps/s; per seed-step, 16 seeds of td3 at 2,000 env
     # steps/s each are 128x faster (target 5x met).
     assert "| ball_run | td3 | 32,000 | SB3 TD3 | 250 |" in text
@@ -245,7 +252,7 @@ def test_peer_rate_median_of_clean():
         }
         for w, d in [(1.0, False), (2.0, False), (4.0, False), (0.1, True)]
     ]
-    rate, flagged, extra = bench_trainers.peer_rate({"runs": runs})
+    rate, flagged, extra = trainers_tables.peer_rate({"runs": runs})
     assert rate == 50.0 and not flagged and extra["n_clean"] == 3
 
 
@@ -263,27 +270,19 @@ def test_peer_td3_measures_in_a_pinned_subprocess():
     json.dumps(r)
 
 
-def test_learn_start_finds_nested_warmups():
+def test_learn_start_is_the_algorithms_warmup():
     import dataclasses
 
     from shrl_jax.registry import RunConfig
-    from shrl_jax.td3 import TD3Config
 
     assert trainer_speed._learn_start(RunConfig(algo="td3")) == 2500
     assert trainer_speed._learn_start(RunConfig(algo="safe_td3", num_envs=4, steps=400)) == 625
-
-    @dataclasses.dataclass(frozen=True)
-    class Two:
-        low: TD3Config = TD3Config(warmup_steps=300)
-        high: TD3Config = TD3Config(warmup_steps=1000)
-
-    @dataclasses.dataclass(frozen=True)
-    class Fake:
-        algo: str = "two"
-        num_envs: int = 1
-        two: Two = Two()
-
-    assert trainer_speed._learn_start(Fake()) == 1000
+    assert trainer_speed._learn_start(RunConfig(algo="trpo")) == 0
+    # HIRO: the later of its two levels' warm-ups
+    cfg = RunConfig(algo="hiro")
+    high = dataclasses.replace(cfg.hiro.high, warmup_steps=7000)
+    cfg = dataclasses.replace(cfg, hiro=dataclasses.replace(cfg.hiro, high=high))
+    assert trainer_speed._learn_start(cfg) == 7000
 
 
 def test_chunk_quantum_covers_update_periods():
@@ -296,6 +295,9 @@ def test_chunk_quantum_covers_update_periods():
 
     cfg = dataclasses.replace(cfg, td3=dataclasses.replace(cfg.td3, policy_delay=3))
     assert trainer_speed._chunk_quantum(cfg) == 96
+    # HIRO: c = 10 and the high actor every 2 high updates (20); TRPO: its rollout
+    assert trainer_speed._chunk_quantum(RunConfig(algo="safe_hiro")) == 160
+    assert trainer_speed._chunk_quantum(RunConfig(algo="trpo")) == 128
 
 
 def test_chunk_size_by_hand():
@@ -330,7 +332,7 @@ def test_render_without_peers_or_matmul_and_with_a_failed_run():
         ],
         "peers": [],
     }
-    text = bench_trainers.render(res, "test machine")
+    text = trainers_tables.render(res, "test machine")
     assert "The peers are not installed" in text
     assert "td3 seeds=64 devices=1: failed (timed out after 1500 s)" in text
     assert "The matmul measurement failed" in text

@@ -19,13 +19,15 @@ import numpy as np
 import pytest
 from brax.envs.base import Env, State
 
-from shrl_jax import hiro, replay
+from shrl_jax import replay
+from shrl_jax.algos import hiro_goals
+from shrl_jax.algos.hiro import HIROConfig
+from shrl_jax.algos.hiro_goals import HighTransition
+from shrl_jax.algos.td3 import TD3Config
+from shrl_jax.registry import RunConfig, make_train, run_defaults, seed_keys, validate
 from shrl_jax.safety import projection as safety_layer
 from shrl_jax.safety.cost_model import CostModel
-from shrl_jax.hiro import HighTransition, HIROConfig
-from shrl_jax.registry import RunConfig, make_train, run_defaults, seed_keys, validate
 from shrl_jax.safety.shield import Shield
-from shrl_jax.td3 import TD3Config
 
 # PURE PIECES --------------------------------------------------------------------
 
@@ -35,14 +37,14 @@ def test_goal_transition_and_intrinsic_reward_by_hand():
     g = jnp.array([0.3, -0.1])
     s1 = jnp.array([0.25, 0.05, -3.0])
     # s + g - s' = (0.1 + 0.3 - 0.25, 0.2 - 0.1 - 0.05) = (0.15, 0.05)
-    np.testing.assert_allclose(hiro.goal_transition(s, g, s1), [0.15, 0.05], atol=1e-7)
+    np.testing.assert_allclose(hiro_goals.goal_transition(s, g, s1), [0.15, 0.05], atol=1e-7)
     np.testing.assert_allclose(
-        hiro.intrinsic_reward(s, g, s1), -np.sqrt(0.15**2 + 0.05**2 + 1e-10), rtol=1e-6
+        hiro_goals.intrinsic_reward(s, g, s1), -np.sqrt(0.15**2 + 0.05**2 + 1e-10), rtol=1e-6
     )
     # Reaching the target exactly: -sqrt(1e-10) = -1e-5, and a finite gradient.
     reached = s.at[:2].add(g)
-    np.testing.assert_allclose(hiro.intrinsic_reward(s, g, reached), -1e-5, rtol=1e-3)
-    grad = jax.grad(lambda x: hiro.intrinsic_reward(s, g, x))(reached)
+    np.testing.assert_allclose(hiro_goals.intrinsic_reward(s, g, reached), -1e-5, rtol=1e-3)
+    grad = jax.grad(lambda x: hiro_goals.intrinsic_reward(s, g, x))(reached)
     assert np.all(np.isfinite(grad))
 
 
@@ -50,10 +52,10 @@ def test_low_observation_drops_the_absolute_xy_unless_asked():
     s = jnp.array([1.0, 2.0, 3.0, 4.0])
     g = jnp.array([-1.0, -2.0])
     np.testing.assert_array_equal(
-        hiro.low_observation(s, g, sees_xy=False), [3.0, 4.0, -1.0, -2.0]
+        hiro_goals.low_observation(s, g, sees_xy=False), [3.0, 4.0, -1.0, -2.0]
     )
     np.testing.assert_array_equal(
-        hiro.low_observation(s, g, sees_xy=True), [1.0, 2.0, 3.0, 4.0, -1.0, -2.0]
+        hiro_goals.low_observation(s, g, sees_xy=True), [1.0, 2.0, 3.0, 4.0, -1.0, -2.0]
     )
 
 
@@ -62,7 +64,7 @@ def test_window_reward_includes_the_correction_penalty_by_hand():
     corrections = jnp.array([0.0, 0.5, 1.0])
     # 0.1 * ((1 - 0) + (2 - 0.05) + (3 - 0.1)) = 0.585 (paper eq. 4 per step, summed).
     np.testing.assert_allclose(
-        hiro.window_reward(rewards, corrections, eta=0.1, scale=0.1), 0.585, rtol=1e-6
+        hiro_goals.window_reward(rewards, corrections, eta=0.1, scale=0.1), 0.585, rtol=1e-6
     )
 
 
@@ -81,7 +83,7 @@ def _synthetic_windows(key, n, c, reach, obs_size=4):
         s_next = s.at[:, :2].add(reach / GAIN * a)
         states.append(s)
         actions.append(a)
-        g = hiro.goal_transition(s, g, s_next)
+        g = hiro_goals.goal_transition(s, g, s_next)
         s = s_next
     batch = HighTransition(
         obs=states[0],
@@ -108,7 +110,7 @@ def test_relabel_recovers_the_goal_that_generated_the_actions(reach):
     wrong = jax.random.uniform(jax.random.key(1), (n, 2), minval=-rng, maxval=rng)
     stored = jnp.where((jnp.arange(n) < n // 2)[:, None], true_goal, wrong)
     batch = batch._replace(goal=stored)
-    goal, best = hiro.relabel(_known_low, batch, jax.random.key(2), rng, 10, 0.5)
+    goal, best = hiro_goals.relabel(_known_low, batch, jax.random.key(2), rng, 10, 0.5)
     goal, best = np.asarray(goal), np.asarray(best)
     err = np.linalg.norm(goal - np.asarray(true_goal), axis=-1)
     # Where the stored goal is the true one it explains the actions exactly: kept
@@ -151,20 +153,20 @@ def test_relabel_ignores_the_steps_after_a_cut_window_ends():
         actions=batch.actions.at[:, cut:].set(-1.0),
     )
     key = jax.random.key(4)
-    g_short, b_short = hiro.relabel(_known_low, short, key, 0.3)
-    g_pad, b_pad = hiro.relabel(_known_low, padded, key, 0.3)
+    g_short, b_short = hiro_goals.relabel(_known_low, short, key, 0.3)
+    g_pad, b_pad = hiro_goals.relabel(_known_low, padded, key, 0.3)
     np.testing.assert_array_equal(b_short, b_pad)
     np.testing.assert_array_equal(g_short, g_pad)
 
 
 def test_add_masked_writes_only_the_masked_rows_in_order():
     state = replay.init(jnp.zeros(()), 5)
-    state = hiro.add_masked(
+    state = replay.add_masked(
         state, jnp.array([1.0, 2.0, 3.0, 4.0]), jnp.array([True, False, True, True])
     )
     np.testing.assert_array_equal(state.data, [1.0, 3.0, 4.0, 0.0, 0.0])
     assert int(state.pos) == 3 and int(state.size) == 3
-    state = hiro.add_masked(
+    state = replay.add_masked(
         state, jnp.array([5.0, 6.0, 7.0, 8.0]), jnp.array([True, True, False, True])
     )
     np.testing.assert_array_equal(state.data, [8.0, 3.0, 4.0, 5.0, 6.0])
@@ -172,7 +174,7 @@ def test_add_masked_writes_only_the_masked_rows_in_order():
 
 
 def test_td3_huber_critic_loss_is_mse_for_small_errors_and_linear_beyond():
-    from shrl_jax.td3 import TD3, Transition
+    from shrl_jax.algos.td3 import TD3, Transition
 
     base = TD3Config(hidden=(4,))
     mse = TD3(base, 3, 2)
@@ -366,8 +368,9 @@ def test_safe_hiro_executes_the_projection_and_stores_the_raw_action(run):
     info = jax.vmap(safety_layer.project_into_box)(
         jnp.asarray(raw), jnp.asarray(c), g, jnp.zeros_like(jnp.asarray(c))
     )
-    # (atol: the compiled trainer and this eager call round the QP differently)
-    np.testing.assert_allclose(executed, info.safe_action, rtol=1e-5, atol=1e-5)
+    # (atol: the compiled trainer and this eager call round the QP differently, by how
+    # much depends on the CPU's vector units: up to 2.2e-5 seen)
+    np.testing.assert_allclose(executed, info.safe_action, rtol=1e-5, atol=5e-5)
     assert np.all(np.abs(raw) <= 1.0)  # the low level acts inside the box
     corr = np.linalg.norm(raw - executed, axis=-1)
     np.testing.assert_allclose(metrics["safety/correction"][0], corr, atol=1e-5)

@@ -10,14 +10,15 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("envs_mjx", "shrl_jax", "experiments")
 # Layers of shrl_jax, lowest first: a module may import only from lower layers.
 SHRL_LAYERS = (
-    ("configs", "params", "replay", "watchdog"),  # utilities; run defaults (data)
+    ("algos", "configs", "params", "replay", "watchdog"),  # utilities; run defaults
     ("safety.projection", "loop", "probe_envs"),  # the QP; the trainer loop; test envs
     ("safety.cost_model",),
     ("safety.cost_data", "safety.cost_cache"),
     ("safety.cost_training",),
     ("safety.shield",),
-    ("td3",),  # algorithms, each importing only what lies below it
-    ("hiro", "trpo"),
+    ("algos.hiro_goals", "algos.on_policy", "algos.td3"),  # what algorithms share; algorithms, each
+    # importing only what lies below it
+    ("algos.hiro", "algos.trpo"),
     ("registry", "sharding"),  # alone knows every algorithm; seeds over devices
     ("run_files",),  # a run directory's files
     ("runner",),  # the host side of a run
@@ -87,7 +88,7 @@ def test_the_graph_sees_function_local_and_type_checking_imports():
     graph = import_graph()
     # imported inside a function; under TYPE_CHECKING
     assert "shrl_jax.safety.cost_training" in graph["shrl_jax.safety.shield"]
-    assert "shrl_jax.safety.shield" in graph["shrl_jax.hiro"]
+    assert "shrl_jax.safety.shield" in graph["shrl_jax.algos.hiro"]
     assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
 
 

@@ -24,7 +24,7 @@ from shrl_jax.registry import (
     validate,
 )
 from shrl_jax.safety.shield import SafetyConfig, Shield, base_algo, is_safe, make_shield
-from shrl_jax.td3 import TD3Config
+from shrl_jax.algos.td3 import TD3Config
 
 # c'_i ~ c_i + g_i . a with g = [[1, 0.5], [-1, 0]]: a push along +x is limited by row 0.
 G = np.array([[1.0, 0.5], [-1.0, 0.0]], np.float32)

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from jax.flatten_util import ravel_pytree
 
-from shrl_jax import trpo
+from shrl_jax.algos import on_policy, trpo
+from shrl_jax.algos.trpo import TRPO, Batch, TRPOConfig
 from shrl_jax.probe_envs import BANDIT_TARGET
 from shrl_jax.registry import RunConfig, make_env, make_train, seed_keys
 from shrl_jax.safety.shield import Shield
-from shrl_jax.trpo import TRPO, Batch, TRPOConfig
 
 TINY = TRPOConfig(hidden=(4,), max_kl=0.01)
 
@@ -29,15 +29,15 @@ def test_conjugate_gradient_solves_spd_systems():
         a = m @ m.T + 0.5 * np.eye(n)
         b = rng.normal(size=n)
         # CG is exact after n iterations in exact arithmetic; extra ones must stay put.
-        x = trpo.conjugate_gradient(jnp.asarray(a).__matmul__, jnp.asarray(b), n + 4)
+        x = on_policy.conjugate_gradient(jnp.asarray(a).__matmul__, jnp.asarray(b), n + 4)
         np.testing.assert_allclose(
             np.asarray(x), np.linalg.solve(a, b), rtol=1e-4, atol=1e-5
         )
     # a zero right-hand side gives x = 0 (no division by r^T r = 0)
-    x = trpo.conjugate_gradient(lambda v: 2.0 * v, jnp.zeros(3), 10)
+    x = on_policy.conjugate_gradient(lambda v: 2.0 * v, jnp.zeros(3), 10)
     np.testing.assert_array_equal(np.asarray(x), 0.0)
     # one iteration on a diagonal system with b an eigenvector is already exact
-    x = trpo.conjugate_gradient(
+    x = on_policy.conjugate_gradient(
         lambda v: jnp.array([2.0, 5.0]) * v, jnp.array([4.0, 0.0]), 1
     )
     np.testing.assert_allclose(np.asarray(x), [2.0, 0.0])
@@ -45,11 +45,11 @@ def test_conjugate_gradient_solves_spd_systems():
 
 def test_gaussian_kl_and_log_prob_hand_values():
     # KL(N(0,1) || N(1, e^2)) = 1 + (1 + 1) / (2 e^2) - 1/2 per dim
-    kl = trpo.gaussian_kl(jnp.zeros(2), jnp.zeros(2), jnp.ones(2), jnp.ones(2))
+    kl = on_policy.gaussian_kl(jnp.zeros(2), jnp.zeros(2), jnp.ones(2), jnp.ones(2))
     np.testing.assert_allclose(float(kl), 2 * (1 + 1 / np.exp(2) - 0.5), rtol=1e-6)
-    lp = trpo.gaussian_log_prob(jnp.zeros(1), jnp.zeros(1), jnp.ones(1))
+    lp = on_policy.gaussian_log_prob(jnp.zeros(1), jnp.zeros(1), jnp.ones(1))
     np.testing.assert_allclose(float(lp), -0.5 - 0.5 * np.log(2 * np.pi), rtol=1e-6)
-    ent = trpo.gaussian_entropy(jnp.full((2,), 0.3))
+    ent = on_policy.gaussian_entropy(jnp.full((2,), 0.3))
     np.testing.assert_allclose(float(ent), 2 * (0.3 + 0.5 * np.log(2 * np.pi * np.e)))
 
 
@@ -77,7 +77,7 @@ def test_gae_scan_equals_python_loop_with_truncations_and_terminals():
     done[3, 2] = trunc[3, 2] = 1.0
     done[7, 2] = 1.0
     term = done * (1.0 - trunc)
-    got = trpo.gae(*map(jnp.asarray, (r, v, nv, term, done)), 0.9, 0.8)
+    got = on_policy.gae(*map(jnp.asarray, (r, v, nv, term, done)), 0.9, 0.8)
     want = _gae_loop(r, v, nv, term, done, 0.9, 0.8)
     np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-6)
     # hand check of one truncated step: delta = r + gamma V(final_obs) - V(s)

@@ -4,7 +4,7 @@
     python -m experiments.bench.peers peer=trpo env_id=SafetyCarRun-v0 [size=N] [threads=T]
 
 Stable-Baselines3's TD3 and sb3-contrib's TRPO (PyTorch, CPU) on bullet-safety-gym 1.4.0,
-set up like ours (`shrl_jax.td3.TD3Config`, `shrl_jax.trpo.TRPOConfig` defaults):
+set up like ours (`shrl_jax.algos.td3.TD3Config`, `shrl_jax.algos.trpo.TRPOConfig` defaults):
 
 - TD3: [64, 64] ReLU actor and twin critics, batch 256, one gradient step per env step,
   `learning_starts` uniform random steps first (ours: `warmup_steps`), Gaussian exploration
@@ -69,7 +69,7 @@ def versions() -> dict:
 
 def _ours_td3():
     """Our TD3 defaults that the peer copies (read from the config, not restated)."""
-    from shrl_jax.td3 import TD3Config
+    from shrl_jax.algos.td3 import TD3Config
 
     return TD3Config()
 
@@ -190,7 +190,7 @@ def measure_trpo(env_id: str, rollouts: int, repeats: int, seed: int = 0) -> dic
     import torch
     from sb3_contrib import TRPO
 
-    from shrl_jax.trpo import TRPOConfig
+    from shrl_jax.algos.trpo import TRPOConfig
 
     ours = TRPOConfig()
     n_steps = 2048  # ours: run_defaults num_envs 16 x rollout_steps 128

@@ -29,37 +29,17 @@ from experiments.bench.timing import (
 RUN_ITERATIONS = 1 << 20
 """The benchmark's run length in trainer steps (only the first few chunks run)."""
 CHUNK_QUANTUM = 32
-"""Timed chunks are multiples of this many trainer steps, and of the update periods
-named by PERIOD_FIELDS in the algorithm's config."""
-PERIOD_FIELDS = ("rollout_steps", "c", "policy_delay")
-"""Config fields (of the algorithm's own config) that are update periods in trainer
-steps: TRPO's rollout, HIRO's high-level interval, TD3's actor delay. The FLOP walk
-checks the result (`whole_periods` in a row)."""
-
+"""Timed chunks are multiples of this many trainer steps, and of the algorithm's update
+periods (`Algorithm.periods`)."""
 
 
 def _learn_start(cfg) -> int:
-    """The first trainer step of learning: the largest warm-up (any int field named
-    like warmup_steps / learning_starts, in env steps per seed) anywhere in the
-    algorithm's config, nested ones included (HIRO's two levels), over num_envs."""
-    import dataclasses
+    """The first trainer step of learning: the algorithm's warm-up (env steps per seed,
+    `Algorithm.warmup`) over num_envs."""
+    from shrl_jax.registry import get_algo
 
-    from shrl_jax.safety import shield as shield_lib
-
-    def warmups(c):
-        for f in dataclasses.fields(c):
-            value = getattr(c, f.name)
-            if dataclasses.is_dataclass(value):
-                yield from warmups(value)
-            elif isinstance(value, int) and not isinstance(value, bool):
-                if any(
-                    w in f.name for w in ("warmup", "learning_starts", "start_steps")
-                ):
-                    yield value
-
-    sub = getattr(cfg, shield_lib.base_algo(cfg.algo), None)
-    steps = max(warmups(sub), default=0) if dataclasses.is_dataclass(sub) else 0
-    return math.ceil(steps / cfg.num_envs)
+    algo = get_algo(cfg.algo)
+    return math.ceil(algo.warmup(getattr(cfg, algo.name)) / cfg.num_envs)
 
 
 def chunk_size(
@@ -79,20 +59,11 @@ def chunk_size(
 
 
 def _chunk_quantum(cfg) -> int:
-    """CHUNK_QUANTUM, made a multiple of every update period (PERIOD_FIELDS) of the
-    algorithm's config."""
-    import dataclasses
+    """CHUNK_QUANTUM, made a multiple of every update period of the algorithm."""
+    from shrl_jax.registry import get_algo
 
-    from shrl_jax.safety import shield as shield_lib
-
-    sub = getattr(cfg, shield_lib.base_algo(cfg.algo), None)
-    q = CHUNK_QUANTUM
-    if dataclasses.is_dataclass(sub):
-        for name in PERIOD_FIELDS:
-            value = getattr(sub, name, None)
-            if isinstance(value, int) and not isinstance(value, bool) and value > 0:
-                q = math.lcm(q, value)
-    return q
+    algo = get_algo(cfg.algo)
+    return math.lcm(CHUNK_QUANTUM, *algo.periods(getattr(cfg, algo.name)))
 
 
 def _config(
@@ -318,7 +289,7 @@ def td3_update_speed(seeds: int, n: int = 200, repeats: int = 5) -> dict:
     import jax.numpy as jnp
 
     from shrl_jax import replay
-    from shrl_jax.td3 import TD3, TD3Config, Transition
+    from shrl_jax.algos.td3 import TD3, TD3Config, Transition
 
     cfg = TD3Config()
     obs_dim, act_dim, b = 8, 2, cfg.batch_size

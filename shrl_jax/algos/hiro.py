@@ -1,6 +1,6 @@
 """HIRO (Nachum et al. 2018) and safe-HIRO (paper sec. 4) in the scan trainer.
 
-Two TD3 levels (`shrl_jax.td3.TD3`), vmapped over seeds like every algorithm:
+Two TD3 levels (`shrl_jax.algos.td3.TD3`), vmapped over seeds like every algorithm:
 
 * The high level acts every `c` env steps and at every episode start. Its action is a
   goal: a relative target on the goal dims obs[0:2] (0.1 * the agent's xy in metres),
@@ -41,6 +41,15 @@ from flax import struct
 
 from envs_mjx.wrappers import wrap_for_training
 from shrl_jax import replay
+from shrl_jax.algos.hiro_goals import (
+    GOAL_DIMS,
+    HighTransition,
+    goal_transition,
+    intrinsic_reward,
+    low_observation,
+    relabel,
+)
+from shrl_jax.algos.td3 import TD3, TD3Config, TD3State, Transition, validate_config
 from shrl_jax.loop import (
     Algorithm,
     LoopConfig,
@@ -49,16 +58,9 @@ from shrl_jax.loop import (
     step_envs,
     step_metrics,
 )
-from shrl_jax.td3 import TD3, TD3Config, TD3State, Transition, validate_config
 
 if TYPE_CHECKING:
     from shrl_jax.safety.shield import Shield
-
-GOAL_DIMS = 2
-"""The goal lives on obs[0:2] (0.1 * the agent's xy in metres, in every task)."""
-SQRT_EPS = 1e-10
-"""Inside the sqrt of the intrinsic reward (its gradient at 0 stays finite)."""
-
 
 def _level_defaults(batch_size: int) -> TD3Config:
     """One HIRO level's TD3: the paper's actor lr, HIRO's Huber critic loss, noise and
@@ -118,124 +120,6 @@ def validate(loop: LoopConfig, h: HIROConfig) -> None:
             )
     for level in ("low", "high"):
         validate_config(getattr(h, level), f"hiro.{level}")
-
-
-# PURE PIECES --------------------------------------------------------------------
-
-
-def goal_transition(obs: jax.Array, goal: jax.Array, next_obs: jax.Array) -> jax.Array:
-    """h(s, g, s') = s + g - s' on the goal dims: the same world target, from s'."""
-    k = goal.shape[-1]
-    return obs[..., :k] + goal - next_obs[..., :k]
-
-
-def intrinsic_reward(obs: jax.Array, goal: jax.Array, next_obs: jax.Array) -> jax.Array:
-    """HIRO's low-level reward -||s + g - s'|| (1e-10 inside the sqrt)."""
-    d = goal_transition(obs, goal, next_obs)
-    return -jnp.sqrt(jnp.sum(d**2, axis=-1) + SQRT_EPS)
-
-
-def low_observation(obs: jax.Array, goal: jax.Array, sees_xy: bool) -> jax.Array:
-    """What the low level observes: (s, g), without the absolute xy unless `sees_xy`."""
-    k = goal.shape[-1]
-    return jnp.concatenate([obs if sees_xy else obs[..., k:], goal], axis=-1)
-
-
-class HighTransition(NamedTuple):
-    """One high-level window of up to c steps."""
-
-    obs: jax.Array
-    """[O] s_t, where the goal was chosen."""
-    goal: jax.Array
-    """[k] g_t, the goal chosen (relabelled when sampled)."""
-    reward: jax.Array
-    """[] high_reward_scale * sum of (env reward - eta * correction) over the window."""
-    next_obs: jax.Array
-    """[O] s_{t+c}: the true obs after the window (final_obs at an episode end)."""
-    terminal: jax.Array
-    """[] 1.0 where the window ended by a termination (truncation: 0, bootstrap)."""
-    states: jax.Array
-    """[c, O] s_t .. s_{t+c-1} (rows past `length` are stale)."""
-    actions: jax.Array
-    """[c, A] the raw low-level actions a_t .. a_{t+c-1}."""
-    length: jax.Array
-    """[] int32: valid steps of the window (c unless an episode end cut it)."""
-
-
-def relabel(
-    low_action,
-    batch: HighTransition,
-    key: jax.Array,
-    goal_range: float,
-    num_candidates: int = 10,
-    std: float = 0.5,
-) -> tuple[jax.Array, jax.Array]:
-    """HIRO's off-policy correction of a batch of windows (Nachum et al. 2018, eq. 5).
-
-    `low_action(states [..., O], goals [..., k]) -> [..., A]` is the current low policy.
-    Returns (goals [B, k], the index of the chosen candidate [B]): 0 = the stored goal,
-    1 = s_{t+c} - s_t, 2.. = Gaussian draws around it (std `std * goal_range` per dim),
-    all clipped to +-goal_range. The score of a candidate g~ is
-    -sum_{i < length} ||a_i - mu_lo(s_i, g~ + s_t - s_i)||^2 (the goal transition
-    from g~ in closed form); ties go to the lowest index, so the stored goal is kept
-    when it explains the actions as well as any other.
-    """
-    b, k = batch.goal.shape
-    c = batch.states.shape[1]
-    start = batch.obs[:, :k]
-    diff = batch.next_obs[:, :k] - start
-    noise = jax.random.normal(key, (b, num_candidates - 2, k)) * (std * goal_range)
-    cands = jnp.concatenate(
-        [batch.goal[:, None], diff[:, None], diff[:, None] + noise], axis=1
-    )
-    cands = jnp.clip(cands, -goal_range, goal_range)  # [B, N, k]
-    to_start = start[:, None, :] - batch.states[:, :, :k]  # [B, c, k]
-    valid = (jnp.arange(c) < batch.length[:, None]).astype(jnp.float32)  # [B, c]
-
-    def score(cand):
-        """-sum_i ||a_i - mu_lo(s_i, g~_i)||^2 of one candidate per window [B, k],
-        with g~_i = g~ + s_t - s_{t+i}."""
-        pred = low_action(batch.states, cand[:, None, :] + to_start)  # [B, c, A]
-        err = jnp.sum((batch.actions - pred) ** 2, axis=-1)  # [B, c]
-        return -jnp.sum(err * valid, axis=-1)
-
-    # One candidate at a time: the low policy's activations for all N candidates at
-    # once ([seeds, B, N, c, 64] under the seed vmap, 41 MB per layer at 16 seeds)
-    # leave the cache, and that ran the relabelling at a third of the matmul rate.
-    scores = jax.lax.map(score, jnp.swapaxes(cands, 0, 1))  # [N, B]
-    best = jnp.argmax(scores.T, axis=-1)
-    chosen = jnp.take_along_axis(cands, best[:, None, None], axis=1)[:, 0]
-    return chosen, best
-
-
-def add_masked(state: replay.ReplayState, batch: Any, mask: jax.Array):
-    """Writes the rows of `batch` where `mask` is set over the oldest slots, in order.
-
-    The others are scattered out of bounds and dropped, so a fixed-shape batch of
-    windows adds only the windows that ended. Needs capacity >= the batch size.
-    """
-    cap = state.capacity
-    m = mask.astype(jnp.int32)
-    offset = jnp.cumsum(m) - m
-    idx = jnp.where(mask, (state.pos + offset) % cap, cap)
-    data = jax.tree.map(
-        lambda buf, x: buf.at[idx].set(x, mode="drop"), state.data, batch
-    )
-    n = jnp.sum(m)
-    return replay.ReplayState(
-        data=data, pos=(state.pos + n) % cap, size=jnp.minimum(state.size + n, cap)
-    )
-
-
-def window_reward(
-    rewards: jax.Array, corrections: jax.Array, eta: float, scale: float
-) -> jax.Array:
-    """The high level's reward of a window: scale * sum_i (R_i - eta * correction_i)
-    (paper eq. 4 per step, summed over the window's steps on the last axis)."""
-    return scale * jnp.sum(rewards - eta * corrections, axis=-1)
-
-
-# THE TRAINER --------------------------------------------------------------------
 
 
 def _cosine(u: jax.Array, v: jax.Array) -> jax.Array:
@@ -449,7 +333,7 @@ def make_train(loop: LoopConfig, h: HIROConfig, env, shield: Shield) -> Trainer:
         count = w.count + 1
         ended = (count >= c) | (done > 0)
         high_r = h.high_reward_scale * reward
-        high_buffer = add_masked(
+        high_buffer = replay.add_masked(
             s.high_buffer,
             HighTransition(
                 obs=w.obs,
@@ -567,4 +451,12 @@ def make_train(loop: LoopConfig, h: HIROConfig, env, shield: Shield) -> Trainer:
     return make_loop(loop, algo, init, real_step, total)
 
 
-ALGORITHM = Algorithm("hiro", make_train, validate)
+ALGORITHM = Algorithm(
+    "hiro",
+    HIROConfig,
+    make_train,
+    validate,
+    warmup=lambda h: max(h.low.warmup_steps, h.high.warmup_steps),
+    # the high level updates every c steps, its actor every policy_delay of those
+    periods=lambda h: (h.c, h.low.policy_delay, h.c * h.high.policy_delay),
+)

@@ -410,4 +410,11 @@ def make_train(loop: LoopConfig, cfg: TD3Config, env, shield) -> Trainer:
     return make_loop(loop, algo, init, real_step, total)
 
 
-ALGORITHM = Algorithm("td3", make_train, validate)
+ALGORITHM = Algorithm(
+    "td3",
+    TD3Config,
+    make_train,
+    validate,
+    warmup=lambda c: c.warmup_steps,
+    periods=lambda c: (c.policy_delay,),
+)
