@@ -23,7 +23,12 @@ def seed_mesh(num_seeds: int) -> jax.sharding.Mesh:
 
 
 def sharded_chunk(trainer, mesh: jax.sharding.Mesh):
-    """trainer.chunk jitted with its seed axis split over `mesh` (no cross-device traffic)."""
+    """trainer.chunk jitted with its seed axis split over `mesh` (no cross-device traffic).
+
+    The outputs' shardings are pinned to the inputs': left to XLA, a zero-size leaf of
+    the state (MJX's empty fields) comes back replicated, and the next chunk's call
+    then disagrees with the shardings the program was compiled for."""
+    seed = jax.sharding.NamedSharding(mesh, P("seed"))
     return jax.jit(
         jax.shard_map(
             trainer.chunk,
@@ -32,5 +37,7 @@ def sharded_chunk(trainer, mesh: jax.sharding.Mesh):
             out_specs=(P("seed"), P("seed")),
             check_vma=False,
         ),
+        in_shardings=(seed, jax.sharding.NamedSharding(mesh, P())),
+        out_shardings=(seed, seed),
         donate_argnums=0,
     )

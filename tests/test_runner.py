@@ -34,3 +34,30 @@ def test_update_metrics_are_averaged_over_update_steps_only():
     assert float(got[0]["loss/critic"]) == 3.0 and float(got[1]["loss/critic"]) == 1.0
     assert float(got[0]["safety/intervened"]) == 0.5  # mean over envs, then steps
     assert float(got[0]["train/updates"]) == 0.25
+
+
+def test_sharded_chunk_keeps_zero_size_leaves_sharded_across_calls():
+    """MJX states hold zero-size fields; the chunk's outputs must come back with the
+    shardings it was compiled for, or the second chunk of a multi-device run fails."""
+    import jax
+    import jax.numpy as jnp
+
+    from shrl_jax.loop import Trainer
+    from shrl_jax.sharding import seed_mesh, sharded_chunk
+
+    def chunk(states, t0):
+        nxt = jax.tree.map(lambda x: x + 1, states)
+        return nxt, {"m": nxt["x"][:, None, 0] + t0}
+
+    trainer = Trainer(cfg=None, algo=None, init=None, step=None, chunk=chunk, train=None)
+    n = len(jax.devices())
+    mesh = seed_mesh(2 * n)
+    run = sharded_chunk(trainer, mesh)
+    seed = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seed"))
+    states = jax.device_put(
+        {"x": jnp.zeros((2 * n, 3)), "empty": jnp.zeros((2 * n, 16, 0))}, seed
+    )
+    for t in range(3):
+        states, metrics = run(states, jnp.int32(t))
+    np.testing.assert_array_equal(np.asarray(states["x"]), 3.0)
+    assert states["empty"].sharding == seed
