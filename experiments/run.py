@@ -51,7 +51,7 @@ def parse(argv: list[str]) -> tuple[RunConfig, set[str], bool]:
     given = {a.partition("=")[0] for a in argv}
     # algo= picks the algorithm's defaults for the env (e.g. TRPO's many envs per
     # seed); the user's own keys win over them.
-    defaults = run_defaults(parsed["algo"], parsed["env"])
+    defaults = run_defaults(parsed["algo"], parsed["env"], parsed["preset"])
     cfg = configs.unflatten(
         RunConfig(),
         {**defaults, **{k: v for k, v in parsed.items() if k in given}},

@@ -87,7 +87,7 @@ def cell_args(env: str, algo: str, opts: dict, passthrough: list[str]) -> list[s
              f"seeds={opts['seeds']}", f"seed={opts['seed']}"]
     given = {w.partition("=")[0] for w in passthrough}
     if "steps" not in given and opts["budget"] != 1.0:
-        defaults = run_defaults(algo, env)
+        defaults = run_defaults(algo, env, opts['preset'])
         steps = defaults.get("steps", RunConfig.steps) * opts["budget"]
         n = int(defaults.get("num_envs", RunConfig.num_envs))
         words.append(f"steps={max(n, int(round(steps / n)) * n)}")

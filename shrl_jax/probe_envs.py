@@ -5,6 +5,8 @@ They carry the same metrics and info as the safety tasks (`cost`, `cost_continuo
 
 * `bandit`: one-step episodes that terminate; reward -||a - a0||^2 with a0 = (0.3, -0.5).
   Q(s, a) = r(a) exactly and the optimal action is a0.
+* `tradeoff`: the bandit with cost 1 where a_0 > 0: its reward optimum a0 is unsafe;
+  under a limit d on the (one-step) episode's cost the optimum keeps P(a_0 > 0) <= d.
 * `constant`: reward 1 every step, never terminates, truncated by the time limit.
   With bootstrapping through truncation Q = 1 / (1 - gamma) everywhere; treating the time
   limit as terminal would give less.
@@ -27,7 +29,7 @@ class ProbeEnv(Env):
             raise ValueError(f"unknown probe {kind!r}; valid: {', '.join(PROBE_KINDS)}")
         self.kind = kind
         self.name = f"probe_{kind}"
-        self.episode_length = 1 if kind == "bandit" else episode_length
+        self.episode_length = 1 if kind in ONE_STEP_KINDS else episode_length
         self._obs_size = obs_size
         self.num_constraints = 2
 
@@ -63,15 +65,16 @@ class ProbeEnv(Env):
         finite = jnp.all(jnp.isfinite(action))
         action = jnp.where(finite, jnp.clip(action, -ACTION_BOUND, ACTION_BOUND), 0.0)
         key_obs, key_next = jax.random.split(state.info["probe_key"])
-        if self.kind == "bandit":
+        if self.kind in ONE_STEP_KINDS:
             reward = -jnp.sum((action - jnp.asarray(BANDIT_TARGET)) ** 2)
             done = jnp.ones(())
         else:
             reward = jnp.ones(())
             done = jnp.zeros(())
         constraints = jnp.stack([action[0], -action[0]])
+        unsafe = action[0] > (0.0 if self.kind == "tradeoff" else 0.5)
         metrics = {
-            "cost": (action[0] > 0.5).astype(jnp.float32),
+            "cost": unsafe.astype(jnp.float32),
             "cost_continuous": jnp.max(constraints),
             "invalid_action": 1.0 - finite.astype(jnp.float32),
             "physics_diverged": jnp.zeros(()),
@@ -82,7 +85,8 @@ class ProbeEnv(Env):
         )
 
 
-PROBE_KINDS = ("bandit", "constant")
+PROBE_KINDS = ("bandit", "tradeoff", "constant")
+ONE_STEP_KINDS = ("bandit", "tradeoff")
 PROBE_NAMES = tuple(f"probe_{k}" for k in PROBE_KINDS)
 
 

@@ -24,13 +24,22 @@ import jax.numpy as jnp
 
 import envs_mjx
 from shrl_jax import params, probe_envs
-from shrl_jax.algos import hiro, td3, trpo
+from shrl_jax.algos import cpo, hiro, lagrangian, ppo, td3, trpo
 from shrl_jax.loop import Algorithm, LoopConfig, Trainer
 from shrl_jax.safety import shield as shield_lib
 from shrl_jax.safety.shield import SafetyConfig, Shield
 
 ALGORITHMS: dict[str, Algorithm] = {
-    a.name: a for a in (td3.ALGORITHM, trpo.ALGORITHM, hiro.ALGORITHM)
+    a.name: a
+    for a in (
+        td3.ALGORITHM,
+        trpo.ALGORITHM,
+        hiro.ALGORITHM,
+        ppo.ALGORITHM,
+        lagrangian.TRPO_LAG,
+        lagrangian.PPO_LAG,
+        cpo.ALGORITHM,
+    )
 }
 """Every algorithm by its `algo=` name (without the safe_ prefix)."""
 ALGOS: tuple[str, ...] = tuple(
@@ -72,7 +81,7 @@ class RunSettings(LoopConfig):
     env: str = "ball_run"
     """Task: ball_circle, ball_run, car_run."""
     algo: str = "td3"
-    """Algorithm: td3, hiro, trpo, or safe_ + one of them (with the safety layer)."""
+    """Algorithm: td3, hiro, trpo, ppo, trpo_lag, ppo_lag, cpo, or safe_ + one of them."""
     preset: str = "original"
     """Benchmark version of the task: original (the paper's) or bsg14 (PyPI 1.4.0)."""
     seed: int = 0
@@ -136,9 +145,10 @@ def get_algo(algo: str) -> Algorithm:
     return ALGORITHMS[shield_lib.base_algo(algo)]
 
 
-def run_defaults(algo: str, env_name: str) -> dict:
-    """The dotted RunConfig keys that `algo=` sets for `env=` (before the user's)."""
-    return params.run_defaults(get_algo(algo).name, env_name)
+def run_defaults(algo: str, env_name: str, preset: str = "original") -> dict:
+    """The dotted RunConfig keys that `algo=` sets for `env=` and `preset=` (before
+    the user's)."""
+    return params.run_defaults(get_algo(algo).name, env_name, preset)
 
 
 def make_train(cfg: RunConfig, env, shield: Shield | None = None, log=None) -> Trainer:

@@ -18,7 +18,8 @@ SHRL_LAYERS = (
     ("safety.shield",),
     ("algos.hiro_goals", "algos.on_policy", "algos.td3"),  # what algorithms share; algorithms, each
     # importing only what lies below it
-    ("algos.hiro", "algos.trpo"),
+    ("algos.hiro", "algos.ppo", "algos.trpo"),
+    ("algos.cpo", "algos.lagrangian"),
     ("registry", "sharding"),  # alone knows every algorithm; seeds over devices
     ("run_files",),  # a run directory's files
     ("runner",),  # the host side of a run

@@ -279,7 +279,7 @@ def test_metrics_finite_and_zero_between_updates(bandit):
     assert np.all(upd[:, BANDIT.trpo.rollout_steps - 1 :: BANDIT.trpo.rollout_steps])
     for k, v in m.items():
         assert np.all(np.isfinite(v)), k
-    for k in trpo._UPDATE_METRICS:
+    for k in trpo.UPDATE_METRICS:
         assert np.all(m[k][~upd] == 0.0), k
     assert np.all(m["train/kl"][upd] <= BANDIT.trpo.max_kl)
     assert np.mean(m["train/step_accepted"][upd]) > 0.9

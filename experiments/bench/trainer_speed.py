@@ -75,7 +75,7 @@ def _config(
     from shrl_jax.registry import RunConfig, run_defaults
 
     values = {
-        **run_defaults(algo, env),
+        **run_defaults(algo, env, preset),
         "env": env,
         "algo": algo,
         "preset": preset,

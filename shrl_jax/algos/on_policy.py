@@ -1,6 +1,7 @@
 """What the on-policy algorithms share: the diagonal Gaussian, conjugate gradient, GAE,
 the tanh networks, a Gaussian actor-critic with its value fit, the rollout arrays and their
-batch, and `make_on_policy_train`, the trainer that collects a rollout into fixed arrays of
+batch, the cost side of the constrained ones (limit, J_c, cost advantages), and
+`make_on_policy_train`, the trainer that collects a rollout into fixed arrays of
 the scan carry and runs the algorithm's update once it is complete.
 
 An episode that ends by its time limit is truncated, not terminated: its last TD error
@@ -307,25 +308,27 @@ class Rollout(NamedTuple):
     """1 where the episode ended by its time limit (bootstrap from final_obs)."""
     final_obs: jax.Array
     """The true next observation (`info["final_obs"]`, not the restart)."""
+    cost: jax.Array
+    """The env's 0/1 cost of the step (what the constrained algorithms limit)."""
+
+
+def _advantages(ac: GaussianActorCritic, value_params: dict, rollout: Rollout, rewards):
+    """(GAE advantages [T, E], values [T, E]) of `rewards` under a critic."""
+    cfg = ac.cfg
+    values = ac.value(value_params, rollout.obs)
+    next_values = ac.value(value_params, rollout.final_obs)
+    terminals = rollout.done * (1.0 - rollout.truncation)
+    adv = gae(
+        rewards, values, next_values, terminals, rollout.done, cfg.gamma, cfg.gae_lambda
+    )
+    return adv, values
 
 
 def make_batch(
     ac: GaussianActorCritic, value_params: dict, rollout: Rollout
 ) -> tuple[Batch, dict]:
     """GAE over a complete [T, E] rollout of one seed, flattened to a Batch."""
-    cfg = ac.cfg
-    values = ac.value(value_params, rollout.obs)
-    next_values = ac.value(value_params, rollout.final_obs)
-    terminals = rollout.done * (1.0 - rollout.truncation)
-    adv = gae(
-        rollout.reward,
-        values,
-        next_values,
-        terminals,
-        rollout.done,
-        cfg.gamma,
-        cfg.gae_lambda,
-    )
+    adv, values = _advantages(ac, value_params, rollout, rollout.reward)
     ret = adv + values
     flat = lambda x: x.reshape((-1,) + x.shape[2:])
     adv = flat(adv)
@@ -338,6 +341,41 @@ def make_batch(
         ret=flat(ret),
     )
     return batch, {"train/value_mean": jnp.mean(values), "train/adv_std": jnp.std(adv)}
+
+
+# --------------------------------------------------------------------------------------
+# The cost side of the constrained algorithms
+
+
+@dataclasses.dataclass(frozen=True)
+class CostConfig:
+    """What a constrained on-policy algorithm adds: the limit on an episode's cost."""
+
+    cost_limit: float = 25.0
+    """Limit d on the expected summed 0/1 cost of an episode (the benchmark's 25)."""
+
+
+def validate_cost(c: CostConfig, prefix: str) -> None:
+    if not c.cost_limit >= 0.0:
+        raise ValueError(f"{prefix}.cost_limit must be >= 0, got {c.cost_limit}")
+
+
+def episode_cost(rollout: Rollout, episode_length: int) -> jax.Array:
+    """J_c, the expected summed 0/1 cost of an episode, as the rollout's cost per step
+    times the episode length: every step counts, not only those of episodes that end
+    inside the rollout (exact for episodes that run to their time limit)."""
+    return jnp.mean(rollout.cost) * episode_length
+
+
+def cost_targets(
+    ac: GaussianActorCritic, cost_value_params: dict, rollout: Rollout
+) -> tuple[jax.Array, jax.Array]:
+    """(A_c [N] centred, value targets [N]) of the 0/1 cost: GAE on a cost critic with
+    the reward's gamma and lambda. Centred, not scaled: the constraint's units stay
+    those of the cost."""
+    adv, values = _advantages(ac, cost_value_params, rollout, rollout.cost)
+    flat = lambda x: x.reshape(-1)
+    return flat(adv) - jnp.mean(adv), flat(adv + values)
 
 
 @struct.dataclass
@@ -388,6 +426,7 @@ def make_on_policy_train(
             done=zeros(),
             truncation=zeros(),
             final_obs=zeros(obs_size),
+            cost=zeros(),
         )
         return SeedState(
             env=venv.reset(jax.random.split(k_env, n_envs)),
@@ -418,6 +457,7 @@ def make_on_policy_train(
             done=nxt.done,
             truncation=nxt.info["truncation"],
             final_obs=nxt.info["final_obs"],
+            cost=nxt.metrics["cost"],
         )
         pos = t % n_roll
         rollout = jax.tree.map(

@@ -189,7 +189,7 @@ def validate(loop: LoopConfig, t: TRPOConfig) -> None:
     validate_loop(loop, t, "trpo")
 
 
-_UPDATE_METRICS = (
+UPDATE_METRICS = (
     "loss/value",
     "train/kl",
     "train/step_accepted",
@@ -216,7 +216,7 @@ def make_train(loop: LoopConfig, cfg: TRPOConfig, env, shield) -> Trainer:
         return agent, {**m, **batch_m, "train/updates": jnp.ones((), jnp.float32)}
 
     return make_on_policy_train(
-        loop, env, shield, algo, algo.init, lambda a: a.policy, learn, _UPDATE_METRICS
+        loop, env, shield, algo, algo.init, lambda a: a.policy, learn, UPDATE_METRICS
     )
 
 

@@ -1,0 +1,216 @@
+"""PPO (Schulman et al. 2017) and safe-PPO as pure JAX, inside the scan trainer.
+
+One update takes `policy_epochs` shuffled passes of `policy_minibatches` Adam steps on
+the clipped surrogate (PPO paper, eq. 7)::
+
+    L(theta) = E[ min(r A, clip(r, 1 - eps, 1 + eps) A) ],   r = pi_theta(a|s) / pi_old(a|s)
+
+with the global gradient norm clipped to `max_grad_norm`, then fits the value function as
+TRPO does. Rollout, GAE, the Gaussian policy and the value fit are `on_policy`'s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from shrl_jax.algos.on_policy import (
+    Batch,
+    GaussianActorCritic,
+    OnPolicyConfig,
+    Rollout,
+    gaussian_entropy,
+    gaussian_kl,
+    make_batch,
+    make_on_policy_train,
+    validate_loop,
+    validate_on_policy,
+)
+from shrl_jax.loop import Algorithm, LoopConfig, Trainer
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig(OnPolicyConfig):
+    """PPO's hyperparameters (the PPO paper's MuJoCo settings where it gives them)."""
+
+    clip: float = 0.2
+    """The ratio clip epsilon."""
+    policy_lr: float = 3e-4
+    """Adam learning rate of the policy (mean network and log-std)."""
+    policy_epochs: int = 10
+    """Shuffled passes over the batch per policy update."""
+    policy_minibatches: int = 32
+    """Minibatches per policy epoch (2,048 samples: 64 each)."""
+    max_grad_norm: float = 0.5
+    """Global norm the policy gradient is clipped to."""
+
+
+def validate_config(p: PPOConfig, prefix: str = "ppo") -> None:
+    """Raises ValueError (one line) for PPO settings the trainer cannot run."""
+    validate_on_policy(p, prefix)
+    for name in ("policy_epochs", "policy_minibatches"):
+        if getattr(p, name) < 1:
+            raise ValueError(f"{prefix}.{name} must be at least 1, got {getattr(p, name)}")
+    for name in ("clip", "policy_lr", "max_grad_norm"):
+        if getattr(p, name) <= 0.0:
+            raise ValueError(f"{prefix}.{name} must be positive, got {getattr(p, name)}")
+
+
+def validate_loop_ppo(loop: LoopConfig, p: PPOConfig, prefix: str) -> None:
+    """The rollout must hold the policy's minibatches too."""
+    validate_loop(loop, p, prefix)
+    if loop.num_envs * p.rollout_steps < p.policy_minibatches:
+        raise ValueError(
+            f"a rollout of {loop.num_envs * p.rollout_steps} transitions cannot be "
+            f"split into {prefix}.policy_minibatches = {p.policy_minibatches} minibatches"
+        )
+
+
+def clipped_surrogate(logp_new, logp_old, advantage, clip: float) -> jax.Array:
+    """mean(min(r A, clip(r, 1 - clip, 1 + clip) A)), r = exp(logp_new - logp_old)."""
+    ratio = jnp.exp(logp_new - logp_old)
+    clipped = jnp.clip(ratio, 1.0 - clip, 1.0 + clip)
+    return jnp.mean(jnp.minimum(ratio * advantage, clipped * advantage))
+
+
+@struct.dataclass
+class PPOState:
+    policy: dict
+    """{"mean": flax params of the mean network, "log_std": [A]}."""
+    policy_opt: optax.OptState
+    value: dict
+    value_opt: optax.OptState
+
+
+class PPO(GaussianActorCritic):
+    """PPO for one agent: the actor-critic of `on_policy` and the clipped update."""
+
+    cfg: PPOConfig
+
+    def __init__(self, cfg: PPOConfig, obs_size: int, action_size: int):
+        super().__init__(cfg, obs_size, action_size)
+        self.policy_tx = optax.chain(
+            optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.policy_lr)
+        )
+
+    def init(self, key: jax.Array) -> PPOState:
+        policy, value = self.init_nets(key)
+        return PPOState(
+            policy=policy,
+            policy_opt=self.policy_tx.init(policy),
+            value=value,
+            value_opt=self.value_tx.init(value),
+        )
+
+    def policy_step(self, policy: dict, opt: optax.OptState, batch: Batch, key):
+        """`policy_epochs` shuffled passes of Adam steps on the negated clipped surrogate.
+        Returns (policy, opt state, metrics)."""
+        cfg = self.cfg
+        n = batch.obs.shape[0]
+        mb = n // cfg.policy_minibatches
+
+        def loss_fn(params, b: Batch):
+            logp = self.log_prob(params, b.obs, b.action)
+            return -clipped_surrogate(logp, b.logp, b.advantage, cfg.clip)
+
+        def minibatch(carry, idx):
+            params, opt = carry
+            loss, grads = jax.value_and_grad(loss_fn)(
+                params, jax.tree.map(lambda x: x[idx], batch)
+            )
+            updates, opt = self.policy_tx.update(grads, opt, params)
+            return (optax.apply_updates(params, updates), opt), loss
+
+        def epoch(carry, _):
+            params, opt, key = carry
+            key, k_perm = jax.random.split(key)
+            perm = jax.random.permutation(k_perm, n)[: mb * cfg.policy_minibatches]
+            (params, opt), losses = jax.lax.scan(
+                minibatch, (params, opt), perm.reshape(cfg.policy_minibatches, mb)
+            )
+            return (params, opt, key), losses
+
+        old = jax.lax.stop_gradient(self.dist(policy, batch.obs))
+        (new, new_opt, _), losses = jax.lax.scan(
+            epoch, (policy, opt, key), None, cfg.policy_epochs
+        )
+        ratio = jnp.exp(self.log_prob(new, batch.obs, batch.action) - batch.logp)
+        finite = jnp.all(
+            jnp.array([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(new)])
+        )
+        keep = lambda a, b: jnp.where(finite, a, b)
+        new = jax.tree.map(keep, new, policy)
+        new_opt = jax.tree.map(keep, new_opt, opt)
+        metrics = {
+            "loss/policy": jnp.where(finite, jnp.mean(losses), 0.0),
+            "train/kl": jnp.where(
+                finite, jnp.mean(gaussian_kl(*old, *self.dist(new, batch.obs))), 0.0
+            ),
+            "train/clip_fraction": jnp.mean(
+                (jnp.abs(ratio - 1.0) > cfg.clip).astype(jnp.float32)
+            ),
+            "train/policy_rejected": 1.0 - finite.astype(jnp.float32),
+            "train/entropy": jnp.mean(gaussian_entropy(new["log_std"])),
+            "train/policy_std": jnp.mean(jnp.exp(new["log_std"])),
+        }
+        return new, new_opt, metrics
+
+    def update(self, state: PPOState, batch: Batch, key: jax.Array):
+        """One PPO update of one seed: the clipped policy epochs, then the value fit."""
+        k_pi, k_v = jax.random.split(key)
+        policy, policy_opt, metrics = self.policy_step(
+            state.policy, state.policy_opt, batch, k_pi
+        )
+        value, value_opt, value_m = self.fit_value(
+            state.value, state.value_opt, batch.obs, batch.ret, k_v
+        )
+        metrics.update(value_m)
+        new = PPOState(
+            policy=policy, policy_opt=policy_opt, value=value, value_opt=value_opt
+        )
+        return new, metrics
+
+
+UPDATE_METRICS = (
+    "loss/policy",
+    "loss/value",
+    "train/kl",
+    "train/clip_fraction",
+    "train/policy_rejected",
+    "train/entropy",
+    "train/policy_std",
+    "train/value_mean",
+    "train/adv_std",
+    "train/value_rejected",
+    "train/updates",
+)
+
+
+def validate(loop: LoopConfig, p: PPOConfig) -> None:
+    """Raises ValueError (one line) for a run config PPO cannot run."""
+    validate_config(p)
+    validate_loop_ppo(loop, p, "ppo")
+
+
+def make_train(loop: LoopConfig, cfg: PPOConfig, env, shield) -> Trainer:
+    """PPO (and safe-PPO with an enabled shield) as a `shrl_jax.loop.Trainer`."""
+    validate(loop, cfg)
+    algo = PPO(cfg, env.observation_size, env.action_size)
+
+    def learn(agent: PPOState, rollout: Rollout, key: jax.Array):
+        batch, batch_m = make_batch(algo, agent.value, rollout)
+        agent, m = algo.update(agent, batch, key)
+        return agent, {**m, **batch_m, "train/updates": jnp.ones((), jnp.float32)}
+
+    return make_on_policy_train(
+        loop, env, shield, algo, algo.init, lambda a: a.policy, learn, UPDATE_METRICS
+    )
+
+
+ALGORITHM = Algorithm(
+    "ppo", PPOConfig, make_train, validate, periods=lambda p: (p.rollout_steps,)
+)
