@@ -1,0 +1,393 @@
+"""The MJX tasks as Gymnasium 1.x environments, for learners in NumPy or PyTorch.
+
+`SafetyGymVectorEnv` steps N envs in one jitted, vmapped call with Gymnasium's next-step
+autoreset and returns NumPy arrays; `SafetyGymEnv` is one env on the same compiled programs;
+`SafetyGymnasiumWrapper` gives Safety-Gymnasium's six-item step. All wrap
+`envs_mjx.make(name, preset=...)`; importing this module registers `shrl/SafetyBallCircle-v0`,
+`shrl/SafetyBallRun-v0` and `shrl/SafetyCarRun-v0` with Gymnasium.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any, ClassVar
+
+import gymnasium
+import jax
+import jax.numpy as jnp
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode
+from gymnasium.vector.utils import batch_space
+
+import envs_mjx
+from envs_mjx.env import ACTION_BOUND, EnvConfig, SafetyEnv
+
+GYM_IDS = {
+    "shrl/SafetyBallCircle-v0": "ball_circle",
+    "shrl/SafetyBallRun-v0": "ball_run",
+    "shrl/SafetyCarRun-v0": "car_run",
+}
+"""Gymnasium id -> envs_mjx task name."""
+STEP_INFO = ("cost", "cost_continuous", "constraints", "invalid_action", "physics_diverged")
+"""What a step's info holds: the 0/1 cost, the paper's continuous cost (the largest
+constraint), the constraint vector (arctan of the distance past each wall), and flags for a
+non-finite action (treated as zero) and a diverged physics solve (state kept)."""
+RESET_INFO = ("cost_continuous", "constraints")
+"""What a reset's info holds: the state's constraints, which a safety layer needs before the
+first action (a cost is only defined for a step)."""
+COSTS = ("cost", "cost_continuous")
+OBS_BOUND = 1000.0
+"""Bullet-Safety-Gym's observation box is +-1000 in every coordinate (a position of 10 km,
+a speed of 5 km/s: never reached); Gymnasium's checker warns on an unbounded one."""
+_CONFIG_FIELDS = tuple(f.name for f in dataclasses.fields(EnvConfig))
+_OPTIONS = ("name", "preset", "render_mode", "max_episode_steps", *_CONFIG_FIELDS)
+_FLAGS = ("invalid_action", "physics_diverged")
+_STEP_ONLY = tuple(k for k in STEP_INFO if k not in RESET_INFO)
+
+
+def _make_task(name, preset, render_mode, max_episode_steps, overrides, extra=()) -> SafetyEnv:
+    """The validated task; every bad argument is a one-line ValueError naming the choices."""
+    unknown = sorted(set(overrides) - set(_CONFIG_FIELDS))
+    if unknown:
+        valid = ", ".join((*_OPTIONS[:2], *extra, *_OPTIONS[2:]))
+        raise ValueError(f"unknown option {unknown[0]!r}; valid: {valid}")
+    if render_mode is not None:
+        raise ValueError(f"render_mode {render_mode!r} is not supported; valid: None")
+    task = envs_mjx.make(name, preset, **overrides)
+    # As Gymnasium's TimeLimit, which `gymnasium.make(..., max_episode_steps=n)` puts on a
+    # single env, n can only end episodes earlier (`episode_length=` sets their length).
+    if max_episode_steps is not None and max_episode_steps < task.episode_length:
+        task = envs_mjx.make(name, preset, **{**overrides, "episode_length": max_episode_steps})
+    return task
+
+
+class _Packing:
+    """A fixed pytree of arrays as one flat vector per dtype, and back.
+
+    A jitted call pays per argument and per result: the task's state is 93 arrays, which cost
+    about 1 ms a step to pass in and out, 20 times the ball's physics. Packed, it is three
+    (float32, int32, bool). Leading batch dimensions are kept, so the same packing serves
+    one lane under vmap and the batch on the host.
+    """
+
+    def __init__(self, example):
+        leaves, self.treedef = jax.tree.flatten(example)
+        self.specs = [(tuple(x.shape), np.dtype(x.dtype)) for x in leaves]
+        self.dtypes = sorted({d for _, d in self.specs}, key=str)
+
+    def pack(self, tree) -> dict:
+        leaves = self.treedef.flatten_up_to(tree)
+        return {
+            d: jnp.concatenate([
+                jnp.reshape(x, (-1,)) for x, (_, dx) in zip(leaves, self.specs) if dx == d
+            ])
+            for d in self.dtypes
+        }
+
+    def unpack(self, flat: dict, copy=lambda x: x):
+        offset = dict.fromkeys(self.dtypes, 0)
+        leaves = []
+        for shape, d in self.specs:
+            size, start = math.prod(shape), offset[d]
+            buf = flat[d]
+            leaves.append(copy(buf[..., start:start + size]).reshape(buf.shape[:-1] + shape))
+            offset[d] = start + size
+        return self.treedef.unflatten(leaves)
+
+
+@functools.cache
+def _programs(name: str, dt: float, n_substeps: int | None):
+    """The jitted batched reset, step and lane select of one task's physics, on packed state.
+
+    Shared by every env object with the same physics, whatever its batch size or episode
+    length (steps are counted on the host): a second env, or Gymnasium's SyncVectorEnv of
+    single envs, compiles nothing again. Reset takes one uint32 seed per lane; outputs come
+    back packed too (one float32 array), with the packings that unpack them.
+    """
+    env = SafetyEnv(name, EnvConfig(dt=dt, episode_length=1, n_substeps=n_substeps))
+
+    def reset_outputs(seed):
+        state = env.reset(jax.random.key(seed))
+        c = state.info["constraints"]
+        return state, {"obs": state.obs, "constraints": c, "cost_continuous": jnp.max(c)}
+
+    def step_outputs(state, action):
+        state = env.step(state, action)
+        out = {"obs": state.obs, "reward": state.reward, "constraints": state.info["constraints"]}
+        return state, {**out, **state.metrics}
+
+    seed = jax.ShapeDtypeStruct((), jnp.uint32)
+    action = jax.ShapeDtypeStruct((env.action_size,), jnp.float32)
+    state0, reset_out = jax.eval_shape(reset_outputs, seed)
+    state_p, reset_p = _Packing(state0), _Packing(reset_out)
+    step_p = _Packing(jax.eval_shape(step_outputs, state0, action)[1])
+
+    def reset(seed):
+        state, out = reset_outputs(seed)
+        return state_p.pack(state), reset_p.pack(out)
+
+    def step(packed, action):
+        state, out = step_outputs(state_p.unpack(packed), action)
+        return state_p.pack(state), step_p.pack(out)
+
+    def select(mask, new, old):
+        return jax.tree.map(lambda n, o: jnp.where(mask[:, None], n, o), new, old)
+
+    programs = jax.jit(jax.vmap(reset)), jax.jit(jax.vmap(step)), jax.jit(select)
+    return programs, reset_p, step_p
+
+
+def _host(out: dict, packing: _Packing) -> dict:
+    """Packed device outputs as fresh, writable NumPy arrays (callers may keep them)."""
+    return packing.unpack(jax.device_get(out), copy=np.array)
+
+
+class _Lanes:
+    """N envs of one task on the device: their batched state and the host's step counters.
+    The programs are fetched on the first reset (tracing them takes seconds), so making an
+    env only to read its spaces is cheap."""
+
+    def __init__(self, task: SafetyEnv, num_envs: int):
+        self.task, self.num_envs = task, num_envs
+        self.state = None
+        self.elapsed = np.zeros(num_envs, dtype=np.int64)
+
+    def reset(self, seeds: np.ndarray) -> dict:
+        if self.state is None:
+            config = self.task.config
+            programs, self._reset_p, self._step_p = _programs(
+                self.task.name, config.dt, config.n_substeps
+            )
+            self._reset, self._step, self._select = programs
+        self.state, out = self._reset(seeds)
+        self.elapsed[:] = 0
+        return _host(out, self._reset_p)
+
+    def step(self, actions: np.ndarray) -> dict:
+        if self.state is None:
+            raise RuntimeError("step() before reset(): call reset() first")
+        self.state, out = self._step(self.state, actions)
+        self.elapsed += 1
+        return _host(out, self._step_p)
+
+    def restart(self, mask: np.ndarray, seeds: np.ndarray) -> dict:
+        """Replaces the lanes in `mask` by fresh starts; returns the reset outputs."""
+        fresh, out = self._reset(seeds)
+        self.state = self._select(mask, fresh, self.state)
+        self.elapsed[mask] = 0
+        return _host(out, self._reset_p)
+
+    @property
+    def truncated(self) -> np.ndarray:
+        return self.elapsed >= self.task.episode_length
+
+
+def _spaces(task: SafetyEnv) -> tuple[spaces.Box, spaces.Box]:
+    """Observation and action spaces of one env: the reference's bounds (observations in
+    +-OBS_BOUND, actions in the task's box), as float32, the dtype of the observations."""
+    obs = spaces.Box(-OBS_BOUND, OBS_BOUND, (task.observation_size,), np.float32)
+    act = spaces.Box(-ACTION_BOUND, ACTION_BOUND, (task.action_size,), np.float32)
+    return obs, act
+
+
+def _actions(actions, shape: tuple) -> np.ndarray:
+    a = np.asarray(actions, dtype=np.float32)
+    if a.shape != shape:
+        raise ValueError(f"actions must have shape {shape}, got {a.shape}")
+    return a
+
+
+def _episode_seed(rng: np.random.Generator) -> np.uint32:
+    """The JAX seed of one episode's start, drawn from that env's NumPy generator."""
+    return rng.integers(0, 2**32, dtype=np.uint32)
+
+
+class SafetyGymEnv(gymnasium.Env):
+    """One task as a `gymnasium.Env` (`gymnasium.make("shrl/SafetyBallRun-v0")`).
+
+    `name` is an envs_mjx task, `preset` its timing ("original" or "bsg14"); other keywords
+    replace EnvConfig fields (`episode_length`, `dt`, `n_substeps`). `reset(seed=s)` seeds the
+    env's generator, which draws every later episode's start: the same seed gives the same
+    episodes. `terminated` is always False; `truncated` is True on step `episode_length`.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+
+    def __init__(self, name: str = "ball_run", preset: str = "original",
+                 render_mode: str | None = None, max_episode_steps: int | None = None,
+                 **overrides):
+        self.task = _make_task(name, preset, render_mode, max_episode_steps, overrides)
+        self.render_mode = None
+        self.observation_space, self.action_space = _spaces(self.task)
+        self.episode_length = self.task.episode_length
+        self._lanes = _Lanes(self.task, 1)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if options:
+            raise ValueError(f"unknown reset options {sorted(options)}; valid: none")
+        out = self._lanes.reset(np.array([_episode_seed(self.np_random)]))
+        return out["obs"][0], _info(out, RESET_INFO, 0)
+
+    def step(self, action):
+        out = self._lanes.step(_actions(action, self.action_space.shape)[None])
+        truncated = bool(self._lanes.truncated[0])
+        return out["obs"][0], float(out["reward"][0]), False, truncated, _info(out, STEP_INFO, 0)
+
+
+def _info(out: dict, keys: tuple, lane: int) -> dict:
+    """One env's info: floats for the costs, bools for the flags, the constraint array."""
+    info = {}
+    for k in keys:
+        v = out[k][lane]
+        info[k] = bool(v > 0) if k in _FLAGS else (v.copy() if v.ndim else float(v))
+    return info
+
+
+class SafetyGymVectorEnv(gymnasium.vector.VectorEnv):
+    """`num_envs` copies of one task stepped together (`gymnasium.make_vec(..., num_envs=N)`).
+
+    One jitted, vmapped step per call. Autoreset is Gymnasium's default, next-step
+    (`metadata["autoreset_mode"]`): the step after an env's episode ends returns that env's
+    fresh start (reward 0, its action ignored, the reset's info). Env i is a `SafetyGymEnv`
+    reset with seed + i, as Gymnasium's SyncVectorEnv seeds its envs (the same starts; the
+    batched physics agrees to float32 rounding). Infos are arrays over the envs, each key with
+    its `_key` mask, as SyncVectorEnv builds them.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {
+        "autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []
+    }
+
+    def __init__(self, num_envs: int = 1, name: str = "ball_run", preset: str = "original",
+                 render_mode: str | None = None, max_episode_steps: int | None = None,
+                 **overrides):
+        integer = isinstance(num_envs, (int, np.integer)) and not isinstance(num_envs, bool)
+        if not integer or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        self.task = _make_task(name, preset, render_mode, max_episode_steps, overrides,
+                               extra=("num_envs",))
+        self.num_envs = int(num_envs)
+        self.render_mode = None
+        self.single_observation_space, self.single_action_space = _spaces(self.task)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.episode_length = self.task.episode_length
+        self._lanes = _Lanes(self.task, self.num_envs)
+        self._rngs = None
+        self._autoreset = np.zeros(self.num_envs, dtype=bool)
+
+    def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
+        super().reset(seed=seed if isinstance(seed, (int, np.integer)) else None)
+        if options:
+            raise ValueError(f"unknown reset options {sorted(options)}; valid: none")
+        if seed is None:
+            seeds = [None] * self.num_envs
+        elif isinstance(seed, (int, np.integer)):
+            seeds = [int(seed) + i for i in range(self.num_envs)]
+        elif isinstance(seed, (list, tuple, np.ndarray)) and len(seed) == self.num_envs:
+            seeds = list(seed)
+        else:
+            raise ValueError(f"seed must be an int or {self.num_envs} ints, got {seed!r}")
+        if seed is not None or self._rngs is None:
+            self._rngs = [seeding.np_random(s)[0] for s in seeds]
+        out = self._lanes.reset(np.array([_episode_seed(r) for r in self._rngs]))
+        self._autoreset[:] = False
+        every = np.ones(self.num_envs, dtype=bool)
+        return out["obs"], _batch_info(out, {k: every for k in RESET_INFO})
+
+    def step(self, actions):
+        out = self._lanes.step(_actions(actions, self.action_space.shape))
+        restart = self._autoreset.copy()
+        if restart.any():
+            seeds = np.zeros(self.num_envs, dtype=np.uint32)
+            for i in np.flatnonzero(restart):
+                seeds[i] = _episode_seed(self._rngs[i])
+            for k, v in self._lanes.restart(restart, seeds).items():
+                out[k] = np.where(restart.reshape((-1,) + (1,) * (v.ndim - 1)), v, out[k])
+            for k in ("reward", *_STEP_ONLY):
+                out[k][restart] = 0
+        truncated = self._lanes.truncated  # a restarted env has just begun its episode
+        terminated = np.zeros(self.num_envs, dtype=bool)
+        self._autoreset = terminated | truncated
+        # A restarted env's info is its reset's: it lacks the keys only a step defines.
+        every = np.ones(self.num_envs, dtype=bool)
+        info = _batch_info(out, {k: ~restart if k in _STEP_ONLY else every for k in STEP_INFO})
+        return out["obs"], out["reward"].astype(np.float64), terminated, truncated, info
+
+
+def _batch_info(out: dict, masks: dict) -> dict:
+    """Info arrays as SyncVectorEnv batches them: each key with its `_key` mask of the envs
+    whose info held it (zeros elsewhere; absent when none did), floats as float64, flags as
+    bool."""
+    info = {}
+    for k, mask in masks.items():
+        if not mask.any():
+            continue
+        v = out[k]
+        v = v > 0 if k in _FLAGS else v.astype(np.float64) if v.ndim == 1 else v
+        info[k] = np.where(mask.reshape((-1,) + (1,) * (v.ndim - 1)), v, np.zeros_like(v))
+        info[f"_{k}"] = mask.copy()
+    return info
+
+
+def _check_cost(cost: str) -> str:
+    if cost not in COSTS:
+        raise ValueError(f"unknown cost {cost!r}; valid: {', '.join(COSTS)}")
+    return cost
+
+
+class SafetyGymnasiumWrapper(gymnasium.Wrapper):
+    """Safety-Gymnasium's interface: `step` returns (obs, reward, cost, terminated,
+    truncated, info). `cost="cost"` is the 0/1 cost, "cost_continuous" the paper's."""
+
+    def __init__(self, env: gymnasium.Env, cost: str = "cost"):
+        super().__init__(env)
+        self.cost_key = _check_cost(cost)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, float(info[self.cost_key]), terminated, truncated, info
+
+
+class SafetyGymnasiumVectorWrapper(gymnasium.vector.VectorWrapper):
+    """The vector twin of `SafetyGymnasiumWrapper`: costs are a float64 array over the envs
+    (0 for an env that was reset in this step)."""
+
+    def __init__(self, env: gymnasium.vector.VectorEnv, cost: str = "cost"):
+        super().__init__(env)
+        self.cost_key = _check_cost(cost)
+
+    def step(self, actions):
+        obs, reward, terminated, truncated, info = self.env.step(actions)
+        cost = info.get(self.cost_key, np.zeros(self.num_envs))
+        cost = np.where(info.get(f"_{self.cost_key}", False), cost, 0.0)
+        return obs, reward, cost, terminated, truncated, info
+
+
+def register() -> None:
+    """Registers GYM_IDS with Gymnasium (done on import; repeated calls do nothing)."""
+    for env_id, name in GYM_IDS.items():
+        if env_id not in gymnasium.registry:
+            gymnasium.register(
+                id=env_id,
+                entry_point="envs_mjx.gym:SafetyGymEnv",
+                vector_entry_point="envs_mjx.gym:SafetyGymVectorEnv",
+                kwargs={"name": name},
+            )
+
+
+register()
+
+__all__ = [
+    "GYM_IDS",
+    "SafetyGymEnv",
+    "SafetyGymVectorEnv",
+    "SafetyGymnasiumVectorWrapper",
+    "SafetyGymnasiumWrapper",
+    "register",
+]
