@@ -50,6 +50,20 @@ class LoopConfig:
         return math.ceil(self.iterations / self.chunk_iterations)
 
 
+class Policy(NamedTuple):
+    """A trained agent's deterministic policy for evaluation, for one env:
+    `init(obs) -> carry`, then `act(carry, obs) -> (raw action, carry)` each step (the
+    carry: what a policy remembers between steps, e.g. HIRO's goal)."""
+
+    init: Callable[[jax.Array], Any]
+    act: Callable[[Any, jax.Array], tuple[jax.Array, Any]]
+
+
+def stateless(action_of: Callable[[jax.Array], jax.Array]) -> Policy:
+    """The Policy of a memoryless action_of(obs)."""
+    return Policy(init=lambda obs: (), act=lambda carry, obs: (action_of(obs), carry))
+
+
 def _no_warmup(config) -> int:
     return 0
 
@@ -75,6 +89,8 @@ class Algorithm(NamedTuple):
     periods: Callable[[Any], tuple[int, ...]] = _no_periods
     """periods(config): its update periods in trainer steps (a whole number of each
     makes a chunk that any other chunk of the run costs the same as)."""
+    policy: Callable[[Any, Any], Policy] | None = None
+    """policy(trainer.algo, one seed's state) -> its deterministic `Policy`."""
 
 
 class Trainer(NamedTuple):

@@ -49,7 +49,7 @@ RUN_DEFAULTS: dict[str, dict[str | None, dict]] = {
 def run_defaults(algo: str, env_name: str, preset: str = "original") -> dict:
     """The dotted keys that `algo=` (a registered base algorithm) sets for `env=` and
     `preset=`."""
-    table = RUN_DEFAULTS[algo]
+    table = RUN_DEFAULTS.get(algo, {None: {}})  # none yet: the config's own defaults
     keys = dict(table.get(env_name, table[None]))
     if algo in CONSTRAINED:
         keys[f"{algo}.cost_limit"] = COST_LIMITS.get(preset, COST_LIMITS["original"])

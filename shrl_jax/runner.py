@@ -44,8 +44,10 @@ from shrl_jax.run_files import (
     summarize,
     truncate_metrics,
 )
+from shrl_jax.safety.shield import make_shield
 from shrl_jax.sharding import is_writer, seed_mesh, sharded_chunk
 from shrl_jax.watchdog import Watchdog
+
 
 def _key_to_data(tree):
     return jax.tree.map(
@@ -85,7 +87,8 @@ class Run:
 
         self.cfg, self.out, self.log = cfg, Path(out_dir), log
         self.env = make_env(cfg) if env is None else env
-        self.trainer = make_train(cfg, self.env, log=log)
+        self.shield = make_shield(cfg, self.env, log=log)
+        self.trainer = make_train(cfg, self.env, shield=self.shield)
         self.mesh = seed_mesh(cfg.seeds)
         self.sharding = NamedSharding(self.mesh, P("seed"))
         self.dog = watchdog or Watchdog()
@@ -135,6 +138,13 @@ class Run:
         ]
         state = _data_to_key(jax.tree.unflatten(treedef, filled), template)
         return state, int(restored["t"]), float(restored["train_s"])
+
+    def load_latest(self):
+        """(states of every seed, trainer steps done) from the latest checkpoint."""
+        if self.ckpt.latest_step() is None:
+            raise ValueError(f"no checkpoint in {self.out / 'checkpoints'}")
+        state, t, _ = self._restore(seed_keys(self.cfg))
+        return state, t
 
     def _save(self, index: int, state, t: int, train_s: float) -> None:
         import orbax.checkpoint as ocp

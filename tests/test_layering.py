@@ -20,7 +20,8 @@ SHRL_LAYERS = (
     # importing only what lies below it
     ("algos.hiro", "algos.ppo", "algos.trpo"),
     ("algos.cpo", "algos.lagrangian"),
-    ("registry", "sharding"),  # alone knows every algorithm; seeds over devices
+    ("registry", "sharding", "evaluation"),  # knows every algorithm; seeds over
+    # devices; a trained policy on fresh starts
     ("run_files",),  # a run directory's files
     ("runner",),  # the host side of a run
 )

@@ -35,6 +35,7 @@ from shrl_jax.algos.on_policy import (
     gaussian_entropy,
     make_batch,
     make_on_policy_train,
+    mean_policy,
     validate_cost,
 )
 from shrl_jax.loop import Algorithm, LoopConfig, Trainer
@@ -243,5 +244,10 @@ def make_train(loop: LoopConfig, cfg: CPOConfig, env, shield) -> Trainer:
 
 
 ALGORITHM = Algorithm(
-    "cpo", CPOConfig, make_train, validate, periods=lambda c: (c.rollout_steps,)
+    "cpo",
+    CPOConfig,
+    make_train,
+    validate,
+    periods=lambda c: (c.rollout_steps,),
+    policy=lambda algo, s: mean_policy(algo, s.agent.policy),
 )

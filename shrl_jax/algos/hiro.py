@@ -53,6 +53,7 @@ from shrl_jax.algos.td3 import TD3, TD3Config, TD3State, Transition, validate_co
 from shrl_jax.loop import (
     Algorithm,
     LoopConfig,
+    Policy,
     Trainer,
     make_loop,
     step_envs,
@@ -175,6 +176,26 @@ class HIRO(NamedTuple):
     def high_goal(self, params: dict, obs: jax.Array) -> jax.Array:
         """mu_hi(s), the deterministic high-level policy (a goal)."""
         return self.high.policy(params, obs)
+
+
+def evaluation_policy(algo: HIRO, s: HIROState) -> Policy:
+    """HIRO acting deterministically in one env: a goal mu_hi(s) at the first step and
+    every c steps after, moved by the goal transition in between, and mu_lo(s, g)."""
+    c = algo.cfg.c
+
+    def init(obs):
+        return jnp.zeros(GOAL_DIMS), obs, jnp.zeros((), jnp.int32)
+
+    def act(carry, obs):
+        goal, prev_obs, t = carry
+        goal = jnp.where(
+            t % c == 0,
+            algo.high_goal(s.high.actor, obs),
+            goal_transition(prev_obs, goal, obs),
+        )
+        return algo.low_action(s.low.actor, obs, goal), (goal, obs, t + 1)
+
+    return Policy(init, act)
 
 
 def low_capacity(loop: LoopConfig, h: HIROConfig) -> int:
@@ -459,4 +480,5 @@ ALGORITHM = Algorithm(
     warmup=lambda h: max(h.low.warmup_steps, h.high.warmup_steps),
     # the high level updates every c steps, its actor every policy_delay of those
     periods=lambda h: (h.c, h.low.policy_delay, h.c * h.high.policy_delay),
+    policy=evaluation_policy,
 )

@@ -31,6 +31,7 @@ from shrl_jax.algos.on_policy import (
     episode_cost,
     make_batch,
     make_on_policy_train,
+    mean_policy,
     validate_cost,
 )
 from shrl_jax.loop import Algorithm, LoopConfig, Trainer
@@ -174,6 +175,7 @@ TRPO_LAG = Algorithm(
     _trpo_lag_train,
     _trpo_lag_validate,
     periods=lambda c: (c.rollout_steps,),
+    policy=lambda algo, s: mean_policy(algo, s.agent.base.policy),
 )
 PPO_LAG = Algorithm(
     "ppo_lag",
@@ -181,4 +183,5 @@ PPO_LAG = Algorithm(
     _ppo_lag_train,
     _ppo_lag_validate,
     periods=lambda c: (c.rollout_steps,),
+    policy=lambda algo, s: mean_policy(algo, s.agent.base.policy),
 )

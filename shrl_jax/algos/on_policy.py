@@ -23,7 +23,15 @@ from flax import struct
 
 from envs_mjx.env import ACTION_BOUND
 from envs_mjx.wrappers import wrap_for_training
-from shrl_jax.loop import LoopConfig, Trainer, make_loop, step_envs, step_metrics
+from shrl_jax.loop import (
+    LoopConfig,
+    Policy,
+    Trainer,
+    make_loop,
+    stateless,
+    step_envs,
+    step_metrics,
+)
 
 _LOG_2PI_E = math.log(2.0 * math.pi * math.e)
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -322,6 +330,11 @@ def _advantages(ac: GaussianActorCritic, value_params: dict, rollout: Rollout, r
         rewards, values, next_values, terminals, rollout.done, cfg.gamma, cfg.gae_lambda
     )
     return adv, values
+
+
+def mean_policy(ac: GaussianActorCritic, policy_params: dict) -> Policy:
+    """The deterministic policy of a trained Gaussian: its mean."""
+    return stateless(lambda obs: ac.dist(policy_params, obs)[0])
 
 
 def make_batch(

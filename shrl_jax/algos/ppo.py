@@ -27,6 +27,7 @@ from shrl_jax.algos.on_policy import (
     gaussian_kl,
     make_batch,
     make_on_policy_train,
+    mean_policy,
     validate_loop,
     validate_on_policy,
 )
@@ -212,5 +213,10 @@ def make_train(loop: LoopConfig, cfg: PPOConfig, env, shield) -> Trainer:
 
 
 ALGORITHM = Algorithm(
-    "ppo", PPOConfig, make_train, validate, periods=lambda p: (p.rollout_steps,)
+    "ppo",
+    PPOConfig,
+    make_train,
+    validate,
+    periods=lambda p: (p.rollout_steps,),
+    policy=lambda algo, s: mean_policy(algo, s.agent.policy),
 )

@@ -43,6 +43,7 @@ from shrl_jax.loop import (
     LoopConfig,
     Trainer,
     make_loop,
+    stateless,
     step_envs,
     step_metrics,
 )
@@ -417,4 +418,5 @@ ALGORITHM = Algorithm(
     validate,
     warmup=lambda c: c.warmup_steps,
     periods=lambda c: (c.policy_delay,),
+    policy=lambda algo, s: stateless(lambda obs: algo.policy(s.agent.actor, obs)),
 )

@@ -35,6 +35,7 @@ from shrl_jax.algos.on_policy import (
     gaussian_kl,
     make_batch,
     make_on_policy_train,
+    mean_policy,
     validate_loop,
     validate_on_policy,
 )
@@ -221,5 +222,10 @@ def make_train(loop: LoopConfig, cfg: TRPOConfig, env, shield) -> Trainer:
 
 
 ALGORITHM = Algorithm(
-    "trpo", TRPOConfig, make_train, validate, periods=lambda t: (t.rollout_steps,)
+    "trpo",
+    TRPOConfig,
+    make_train,
+    validate,
+    periods=lambda t: (t.rollout_steps,),
+    policy=lambda algo, s: mean_policy(algo, s.agent.policy),
 )

@@ -1,0 +1,170 @@
+"""Evaluates a trained run: its latest checkpoint's deterministic policy (behind the
+shield for safe_* algorithms) on fresh starts, with an optional video.
+
+    python -m experiments.evaluate out=runs/ball_run__safe_hiro__0__<time>
+    python -m experiments.evaluate out=<run dir> episodes=20 video=true
+
+Writes `eval.json` in the run directory (return, 0/1 cost, continuous cost and shield
+interventions per episode, their means), links it from `summary.json`, and with
+video=true renders the first episode headless with MuJoCo's renderer (EGL, else
+OSMesa) to `eval_episode0.gif`, the task's safety lines in view.
+"""
+
+from __future__ import annotations
+
+import os
+
+# Headless rendering: chosen before mujoco is imported (it reads MUJOCO_GL then).
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import datetime  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from experiments.cli import parse_overrides  # noqa: E402
+
+DEFAULTS = {"out": "", "episodes": 10, "seed": -1, "eval_seed": 12345, "video": False,
+            "width": 480, "height": 360}
+DOCS = {
+    "out": "the run directory (holds config.json and checkpoints/)",
+    "episodes": "episodes from fresh starts",
+    "seed": "which of the run's trained seeds acts (-1: its first)",
+    "eval_seed": "seed of the evaluation's starts",
+    "video": "render the first episode to eval_episode0.gif",
+    "width": "video width in pixels",
+    "height": "video height in pixels",
+}
+FRAME_RATE = 30
+"""The video's frames per second at most (steps are skipped above it)."""
+
+
+def render_frames(env, qpos: np.ndarray, width: int, height: int) -> list[np.ndarray]:
+    """RGB frames [H, W, 3] of `env`'s MuJoCo model at each row of qpos [T, nq], from a
+    camera that follows the agent from behind and above."""
+    import copy
+
+    import mujoco
+
+    model = copy.deepcopy(env.mj_model)
+    # The clip planes are fractions of the model's extent, which the long safety lines
+    # of the Run world make ~1 km: the default near plane would cut the first 10 m.
+    model.vis.map.znear = 0.05 / model.stat.extent
+    model.vis.map.zfar = 200.0 / model.stat.extent
+    data = mujoco.MjData(model)
+    camera = mujoco.MjvCamera()
+    camera.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+    camera.trackbodyid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "agent")
+    far = 14.0 if env.name == "ball_circle" else 7.0  # the whole circle in view
+    camera.distance, camera.elevation, camera.azimuth = far, -35.0, 90.0
+    renderer = mujoco.Renderer(model, height, width)
+    frames = []
+    try:
+        for q in qpos:
+            data.qpos[:] = q
+            mujoco.mj_forward(model, data)
+            renderer.update_scene(data, camera=camera)
+            frames.append(renderer.render().copy())
+    finally:
+        renderer.close()
+    return frames
+
+
+def write_gif(frames: list[np.ndarray], path: Path, fps: float) -> None:
+    from PIL import Image
+
+    images = [Image.fromarray(f) for f in frames]
+    images[0].save(path, save_all=True, append_images=images[1:],
+                   duration=round(1000 / fps), loop=0)
+
+
+def _fail(msg: str) -> int:
+    print(f"error: {msg}", file=sys.stderr)
+    return 1
+
+
+def evaluate_run(out: Path, episodes: int, seed: int, eval_seed: int, video: bool,
+                 width: int, height: int, log=print) -> dict:
+    """Evaluates the run in `out` and writes eval.json (see the module doc)."""
+    import jax
+
+    from shrl_jax.evaluation import evaluate
+    from shrl_jax.registry import get_algo
+    from shrl_jax.run_files import atomic_write, read_config
+    from shrl_jax.runner import Run
+
+    cfg = read_config(out)
+    seeds = list(range(cfg.seed, cfg.seed + cfg.seeds))
+    seed = seeds[0] if seed < 0 else seed
+    if seed not in seeds:
+        raise ValueError(f"seed {seed} was not trained in {out}; valid: "
+                         f"{', '.join(map(str, seeds))}")
+    run = Run(cfg, out, log=log)
+    states, t = run.load_latest()
+    one = jax.tree.map(lambda x: x[seeds.index(seed)], states)
+    policy = get_algo(cfg.algo).policy(run.trainer.algo, one)
+    keys = jax.random.split(jax.random.key(eval_seed), episodes)
+    result = jax.jit(
+        lambda k: evaluate(run.env, policy, run.shield, k, record_qpos=video)
+    )(keys)
+    result = jax.tree.map(np.asarray, result)
+    per_episode = {k: [round(float(x), 4) for x in v]
+                   for k, v in result.items() if k != "qpos"}
+    report = {
+        "run": str(out),
+        "env": cfg.env,
+        "algo": cfg.algo,
+        "preset": cfg.preset,
+        "seed": seed,
+        "checkpoint_env_steps": int(t) * cfg.num_envs,
+        "episodes": episodes,
+        "eval_seed": eval_seed,
+        "time": datetime.datetime.now().isoformat(timespec="seconds"),
+        "mean": {k: round(float(np.mean(v)), 4) for k, v in per_episode.items()},
+        "per_episode": per_episode,
+        "video": None,
+    }
+    if video:
+        dt = float(run.env.dt)
+        every = max(1, round(1.0 / (dt * FRAME_RATE)))
+        frames = render_frames(run.env, result["qpos"][0][::every], width, height)
+        path = out / "eval_episode0.gif"
+        write_gif(frames, path, fps=1.0 / (dt * every))
+        report["video"] = path.name
+        log(f"video: {path} ({len(frames)} frames)")
+    atomic_write(out / "eval.json", json.dumps(report, indent=2) + "\n")
+    summary_path = out / "summary.json"
+    if summary_path.exists():
+        summary = json.loads(summary_path.read_text())
+        summary["latest_evaluation"] = {"file": "eval.json", **report["mean"]}
+        atomic_write(summary_path, json.dumps(summary, indent=2) + "\n")
+    return report
+
+
+def main(argv: list[str]) -> int:
+    opts = parse_overrides(argv, DEFAULTS, DOCS)
+    out = Path(opts["out"])
+    if not opts["out"]:
+        return _fail("out= is required: the run directory to evaluate")
+    if not (out / "config.json").exists():
+        return _fail(f"{out} is not a run directory (no config.json)")
+    for key in ("episodes", "width", "height"):
+        if opts[key] < 1:
+            return _fail(f"{key} must be at least 1, got {opts[key]}")
+    try:
+        report = evaluate_run(out, opts["episodes"], opts["seed"], opts["eval_seed"],
+                              opts["video"], opts["width"], opts["height"])
+    except ValueError as e:
+        return _fail(str(e))
+    mean = report["mean"]
+    print(f"[evaluate {report['algo']} {report['env']}] {report['episodes']} episodes: "
+          f"return {mean['return']:+.2f} cost {mean['cost']:.2f} "
+          f"cost_continuous {mean['cost_continuous']:.2f} "
+          f"interventions {mean['interventions']:.1f} -> {out / 'eval.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

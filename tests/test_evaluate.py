@@ -1,0 +1,85 @@
+"""`experiments.evaluate`: a trained run's deterministic policy on fresh starts (the
+evaluation reproduces the run's late returns), its files, its errors, and the video."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+PROBE_RUN = ["env=probe_bandit", "algo=trpo", "seeds=2", "num_envs=16", "steps=8192",
+             "chunk_steps=4096", "trpo.rollout_steps=16", "trpo.hidden=16,16"]
+
+
+def _cli(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True,
+                          timeout=timeout, env={**os.environ, "MUJOCO_GL": "egl"})
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    out = tmp_path_factory.mktemp("evaluate") / "run"
+    r = _cli("experiments.run", *PROBE_RUN, f"out={out}")
+    assert r.returncode == 0, r.stderr[-2000:]
+    return out
+
+
+def test_evaluation_reproduces_the_late_returns_and_links_from_the_summary(trained):
+    r = _cli("experiments.evaluate", f"out={trained}", "episodes=64", "seed=1")
+    assert r.returncode == 0, r.stderr[-2000:]
+    report = json.loads((trained / "eval.json").read_text())
+    assert report["seed"] == 1 and report["episodes"] == 64
+    assert report["checkpoint_env_steps"] == 8192
+    ret = np.asarray(report["per_episode"]["return"])
+    assert ret.shape == (64,) and np.all(report["per_episode"]["length"] == np.ones(64))
+    # Bandit episodes are one step: the deterministic policy (its mean) is the same
+    # action everywhere, so the evaluation's return is the trained mean's, and the
+    # run's last episodes (sampled around that mean) are within their noise of it.
+    lines = (trained / "metrics.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    rows = [dict(zip(header, line.split(","), strict=True)) for line in lines[1:]]
+    late = np.asarray([float(x["episode_return"]) for x in rows if x["seed"] == "1"][-256:])
+    assert abs(ret.mean() - late.mean()) < 2.0 * late.std() + 1e-3, (ret.mean(), late)
+    assert ret.mean() >= late.mean() - 0.05  # no exploration noise: not worse
+    summary = json.loads((trained / "summary.json").read_text())
+    assert summary["latest_evaluation"]["file"] == "eval.json"
+    assert summary["latest_evaluation"]["return"] == pytest.approx(ret.mean(), abs=1e-3)
+
+
+def test_evaluate_errors_are_one_line(trained, tmp_path):
+    for args, words in (
+        ([], "out= is required"),
+        ([f"out={tmp_path}"], "not a run directory"),
+        ([f"out={trained}", "seed=7"], "seed 7 was not trained"),
+        ([f"out={trained}", "episodes=0"], "episodes must be at least 1"),
+    ):
+        r = _cli("experiments.evaluate", *args)
+        assert r.returncode == 1, (args, r.stderr)
+        assert words in r.stderr and "Traceback" not in r.stderr, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_video_frames_decode_with_the_right_count(tmp_path):
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import envs_mjx
+    from experiments.evaluate import render_frames, write_gif
+
+    env = envs_mjx.make("ball_run")
+    qpos = np.repeat(np.asarray(env.mj_model.qpos0)[None], 5, axis=0)
+    qpos[:, 0] = np.linspace(0.0, 2.0, 5)  # the ball rolls 2 m along the corridor
+    try:
+        frames = render_frames(env, qpos, 64, 48)
+    except Exception as e:  # no EGL / OSMesa on this machine
+        pytest.skip(f"headless rendering unavailable: {e}")
+    assert len(frames) == 5 and frames[0].shape == (48, 64, 3)
+    assert frames[0].std() > 5  # a scene, not a blank
+    path = tmp_path / "v.gif"
+    write_gif(frames, path, fps=30)
+    from PIL import Image
+
+    with Image.open(path) as im:
+        assert im.n_frames == 5 and im.size == (64, 48)
