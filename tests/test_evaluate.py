@@ -83,3 +83,28 @@ def test_video_frames_decode_with_the_right_count(tmp_path):
 
     with Image.open(path) as im:
         assert im.n_frames == 5 and im.size == (64, 48)
+
+
+def test_hiro_policy_redecides_every_c_steps_and_moves_the_goal_between():
+    from types import SimpleNamespace
+
+    import jax.numpy as jnp
+
+    from shrl_jax.algos import hiro
+
+    algo = SimpleNamespace(
+        cfg=SimpleNamespace(c=3),
+        high_goal=lambda params, obs: jnp.full(2, 10.0 * (1.0 + obs[2])),  # marks its obs
+        low_action=lambda params, obs, goal: goal,  # shows the goal it was given
+    )
+    state = SimpleNamespace(high=SimpleNamespace(actor=None), low=SimpleNamespace(actor=None))
+    policy = hiro.evaluation_policy(algo, state)
+    observations = [jnp.array([0.1 * t, 0.0, float(t)]) for t in range(7)]
+    carry = policy.init(observations[0])
+    goals = []
+    for obs in observations:
+        goal, carry = policy.act(carry, obs)
+        goals.append(np.asarray(goal))
+    # new goals at t = 0, 3, 6; in between g_t = s_{t-1} + g_{t-1} - s_t (x moves 0.1)
+    want = [[10, 10], [9.9, 10], [9.8, 10], [40, 40], [39.9, 40], [39.8, 40], [70, 70]]
+    np.testing.assert_allclose(np.stack(goals), want, rtol=1e-6)
