@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -32,6 +33,7 @@ import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from shrl_jax.live_log import TensorBoardLog, progress_bar, time_left
 from shrl_jax.registry import RunConfig, make_env, make_train, seed_keys
 from shrl_jax.run_files import (
     CSV_COLUMNS,
@@ -180,6 +182,11 @@ class Run:
             if is_writer():
                 atomic_write(metrics_path, ",".join(CSV_COLUMNS) + "\n")
 
+        tb = None
+        if is_writer():
+            seeds = list(range(cfg.seed, cfg.seed + cfg.seeds))
+            tb = TensorBoardLog(self.out, seeds, purge_step=t * cfg.num_envs + 1 if t else None)
+
         t_compile = time.perf_counter()
         # A compile has its own bound and does not feed the chunks' adaptive deadline.
         with self.dog.guard(
@@ -219,11 +226,15 @@ class Run:
                         os.fsync(f.fileno())
             t += done_steps
             train_s += chunk_s
+            if tb is not None:
+                tb.chunk(t * cfg.num_envs, rows, CSV_COLUMNS, diag, keys)
             self._save(index + 1, state, t, train_s)
             recent = (recent + rows)[-max(1, cfg.seeds * cfg.num_envs * 2) :]
             self._progress(metrics, t, chunk_s, done_steps, recent)
 
         self.ckpt.close()
+        if tb is not None:
+            tb.close()
         return self._finish(compile_s, train_s)
 
     def _gather(self, metrics):
@@ -238,7 +249,10 @@ class Run:
         sps = cfg.seeds * cfg.num_envs * done_steps / max(chunk_s, 1e-9)
         where = f"{t * cfg.num_envs:,}/{cfg.steps:,} env steps per seed x{cfg.seeds}"
         speed = f"{sps:,.0f} env steps/s ({sps / cfg.seeds:,.0f} per seed)"
-        parts = [f"[{cfg.algo} {cfg.env}] {where}", speed]
+        left = time_left(t, cfg.iterations, chunk_s / max(done_steps, 1))
+        parts = [f"[{cfg.algo} {cfg.env}] {where}", f"{speed}, {left} left"]
+        if sys.stdout.isatty():  # a bar on a terminal; logs and pipes get plain lines
+            parts[0] = f"{progress_bar(t, cfg.iterations)} {parts[0]}"
         if recent:
             r = np.array([[float(x[3]), float(x[4])] for x in recent])
             parts.append(f"return {r[:, 0].mean():+.2f} cost {r[:, 1].mean():.2f}")

@@ -108,6 +108,34 @@ def test_run_directory(reference):
     assert "summary:" in proc.stdout
 
 
+def _scalars(out: Path, seed: int, tag: str) -> list[tuple[int, float]]:
+    """(step, value) of one tag, read back by TensorBoard's own event reader."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(out / "tensorboard" / f"seed_{seed}"))
+    acc.Reload()
+    return [(e.step, round(e.value, 5)) for e in acc.Scalars(tag)]
+
+
+def test_tensorboard_holds_the_csv_metrics(reference):
+    out, _ = reference
+    rows = _rows(out)
+    with (out / "train_metrics.csv").open() as f:
+        train = list(csv.DictReader(f))
+    for seed in (0, 1):
+        got = _scalars(out, seed, "episode/return")
+        assert [step for step, _ in got] == [200 * i for i in range(1, 13)]  # each chunk
+        for step, value in got:  # the chunk's mean over its episodes in metrics.csv
+            mine = [float(r["episode_return"]) for r in rows
+                    if r["seed"] == str(seed) and step - 200 < int(r["env_steps"]) <= step]
+            assert value == pytest.approx(np.mean(mine), abs=1e-4)
+        mine = [r for r in train if r["seed"] == str(seed)]
+        for key in ("loss/critic", "train/reward"):
+            got = np.asarray(_scalars(out, seed, key))
+            want = np.asarray([(int(r["env_steps"]), float(r[key])) for r in mine])
+            np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5, err_msg=key)
+
+
 def test_refuses_to_overwrite(reference, capsys):
     out, _ = reference
     with pytest.raises(SystemExit, match="already exists"):
@@ -146,6 +174,9 @@ def _kill_and_resume(args, out: Path, ref_out: Path, kill_after: int) -> None:
     for key in a:
         if key.startswith("final_"):
             assert a[key] == b[key], key
+    # TensorBoard: what the killed run wrote after its checkpoint is purged on resume
+    for seed in (0, 1):
+        assert _scalars(out, seed, "episode/return") == _scalars(ref_out, seed, "episode/return")
 
 
 def test_kill_and_resume_matches_uninterrupted(reference, tmp_path):
