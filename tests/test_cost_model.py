@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import envs_mjx
 from shrl_jax.safety import cost_cache, cost_data, cost_model, cost_training
 
 ENV, PRESET = "ball_run", "original"
@@ -259,6 +260,37 @@ def test_stale_entries_are_rejected(trained, tmp_path):
     shutil.copy(src / "metadata.json", entry / "metadata.json")
     shutil.rmtree(entry / "params")
     rejected(match="params")
+
+
+def test_a_shipped_entry_is_loaded_when_the_cache_has_none(trained, tmp_path, monkeypatch):
+    _, params, report = trained
+    shipped = tmp_path / "shipped"
+    src = Path(report["cache"]["path"])
+    shutil.copytree(src, shipped / src.name)
+    monkeypatch.setattr(cost_training, "SHIPPED_DIR", shipped)
+    got = cost_training.load_or_train(ENV, PRESET, SMALL, cache_dir=tmp_path / "empty")
+    assert got.report["cache"]["status"] == "shipped"
+    jax.tree.map(np.testing.assert_array_equal, got.params, params)
+    assert not (tmp_path / "empty").exists()  # loading a shipped model writes nothing
+
+
+def test_shipped_models_match_todays_envs():
+    """Each shipped entry's key is the one a run's default cost model (the shield's
+    `SafetyConfig().cost_model`) has today: an edited env (XML, agent, timing) or
+    config makes it stale, and this says so."""
+    from shrl_jax.safety.shield import SafetyConfig
+
+    entries = [p for p in cost_cache.SHIPPED_DIR.iterdir() if p.is_dir()]
+    assert entries, "no shipped cost models"
+    for entry in entries:
+        env_name, preset, _ = entry.name.split("__")
+        env = envs_mjx.make(env_name, preset)
+        want = cost_cache.cache_key(
+            env_name, preset, SafetyConfig().cost_model, cost_cache.env_fingerprint(env)
+        )
+        assert entry.name == want, f"{entry.name} is stale; regenerate it ({want})"
+        meta = json.loads((entry / "metadata.json").read_text())
+        assert meta["key"] == entry.name
 
 
 def test_mismatched_entry_is_retrained_not_used(trained, cache_dir):

@@ -20,6 +20,11 @@ from shrl_jax.safety.cost_model import FORMAT_VERSION, CostModelConfig
 
 
 # ---------------------------------------------------------------------------- cache
+SHIPPED_DIR = Path(__file__).parent / "shipped"
+"""Cost models shipped with the package (entries like the cache's, read only): a first
+run loads them instead of training, where their key (config, env fingerprint) matches."""
+
+
 def default_cache_dir() -> Path:
     """``$SHRL_CACHE_DIR`` if set, else ``~/.cache/shrl_jax/cost_models``."""
     env = os.environ.get("SHRL_CACHE_DIR")

@@ -16,8 +16,14 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-
-from shrl_jax.safety.cost_cache import cache_key, default_cache_dir, env_fingerprint, load_entry, save_entry
+from shrl_jax.safety.cost_cache import (
+    SHIPPED_DIR,
+    cache_key,
+    default_cache_dir,
+    env_fingerprint,
+    load_entry,
+    save_entry,
+)
 from shrl_jax.safety.cost_data import collector_for
 from shrl_jax.safety.cost_model import (
     FORMAT_VERSION,
@@ -272,21 +278,21 @@ def load_or_train(
     }
     reason = "retrain requested"
     if not retrain:
-        if path.exists():
-            template = model.init(jax.random.key(0))
+        reason = "not cached"
+        template = model.init(jax.random.key(0))
+        # the user's cache first (a model they retrained wins), then the shipped one
+        for where, entry in (("loaded", path), ("shipped", SHIPPED_DIR / key)):
+            if not entry.exists():
+                continue
             try:
-                params, meta = load_entry(path, expected, template)
-                report = {
-                    **meta["report"],
-                    "cache": {"status": "loaded", "path": str(path)},
-                }
-                log(f"loaded {path}")
-                return TrainedCostModel(model, params, report)
+                params, meta = load_entry(entry, expected, template)
             except ValueError as e:
                 reason = f"stale entry: {e}"
-                log(f"not using {path}: {e}")
-        else:
-            reason = "not cached"
+                log(f"not using {entry}: {e}")
+                continue
+            report = {**meta["report"], "cache": {"status": where, "path": str(entry)}}
+            log(f"loaded {entry}")
+            return TrainedCostModel(model, params, report)
     model, params, report = train_and_evaluate(env_name, preset, config, log)
     save_entry(path, params, {**expected, "report": report, "created": time.time()})
     log(f"saved {path}")
