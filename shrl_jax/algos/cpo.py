@@ -197,8 +197,7 @@ UPDATE_METRICS = (
 
 def validate(loop: LoopConfig, cfg: CPOConfig) -> None:
     """Raises ValueError (one line) for a run config CPO cannot run."""
-    trpo.validate_config(cfg, "cpo")
-    trpo.validate_loop(loop, cfg, "cpo")
+    trpo.validate(loop, cfg, "cpo")
     validate_cost(cfg, "cpo")
 
 
@@ -219,7 +218,8 @@ def make_train(loop: LoopConfig, cfg: CPOConfig, env, shield) -> Trainer:
             agent.value, agent.value_opt, batch.obs, batch.ret, k_v
         )
         cost_value, cost_opt, cost_m = algo.fit_value(
-            agent.cost_value, agent.cost_value_opt, batch.obs, ret_c, k_c
+            agent.cost_value, agent.cost_value_opt, batch.obs, ret_c, k_c,
+            name="cost_value",
         )
         new = CPOState(
             policy=policy,
@@ -232,8 +232,7 @@ def make_train(loop: LoopConfig, cfg: CPOConfig, env, shield) -> Trainer:
             **m,
             **value_m,
             **batch_m,
-            "loss/cost_value": cost_m["loss/value"],
-            "train/cost_value_rejected": cost_m["train/value_rejected"],
+            **cost_m,
             "train/episode_cost": j_c,
             "train/updates": jnp.ones((), jnp.float32),
         }

@@ -89,8 +89,9 @@ class LagrangeState:
     lagrange_opt: optax.OptState
 
 
-def _make_train(base_cls, update_metrics, name: str):
-    """make_train of the Lagrangian variant of `base_cls` (TRPO, PPO)."""
+def _make_train(base_cls, validate_base, update_metrics, name: str):
+    """make_train and validate of the Lagrangian variant of `base_cls` (TRPO, PPO),
+    whose settings `validate_base(loop, cfg, prefix)` checks."""
 
     def make_train(loop: LoopConfig, cfg, env, shield) -> Trainer:
         validate(loop, cfg)
@@ -126,7 +127,8 @@ def _make_train(base_cls, update_metrics, name: str):
             )
             base, m = algo.update(agent.base, batch, k_base)
             cost_value, cost_opt, cost_m = algo.fit_value(
-                agent.cost_value, agent.cost_value_opt, batch.obs, ret_c, k_cost
+                agent.cost_value, agent.cost_value_opt, batch.obs, ret_c, k_cost,
+                name="cost_value",
             )
             new = LagrangeState(
                 base=base,
@@ -138,8 +140,7 @@ def _make_train(base_cls, update_metrics, name: str):
             return new, {
                 **m,
                 **batch_m,
-                "loss/cost_value": cost_m["loss/value"],
-                "train/cost_value_rejected": cost_m["train/value_rejected"],
+                **cost_m,
                 "train/lagrange": lam,
                 "train/episode_cost": j_c,
                 "train/updates": jnp.ones((), jnp.float32),
@@ -153,21 +154,18 @@ def _make_train(base_cls, update_metrics, name: str):
 
     def validate(loop: LoopConfig, cfg) -> None:
         """Raises ValueError (one line) for a run config the variant cannot run."""
-        if base_cls is trpo.TRPO:
-            trpo.validate_config(cfg, name)
-            trpo.validate_loop(loop, cfg, name)
-        else:
-            ppo.validate_config(cfg, name)
-            ppo.validate_loop_ppo(loop, cfg, name)
+        validate_base(loop, cfg, name)
         validate_lagrange(cfg, name)
 
     return make_train, validate
 
 
 _trpo_lag_train, _trpo_lag_validate = _make_train(
-    trpo.TRPO, trpo.UPDATE_METRICS, "trpo_lag"
+    trpo.TRPO, trpo.validate, trpo.UPDATE_METRICS, "trpo_lag"
 )
-_ppo_lag_train, _ppo_lag_validate = _make_train(ppo.PPO, ppo.UPDATE_METRICS, "ppo_lag")
+_ppo_lag_train, _ppo_lag_validate = _make_train(
+    ppo.PPO, ppo.validate, ppo.UPDATE_METRICS, "ppo_lag"
+)
 
 TRPO_LAG = Algorithm(
     "trpo_lag",

@@ -212,6 +212,42 @@ class Batch(NamedTuple):
     """[N] value targets: raw GAE advantage + V_old(obs)."""
 
 
+def all_finite(tree) -> jax.Array:
+    """[] bool: every element of every leaf of `tree` is finite."""
+    return jnp.all(jnp.array([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
+
+
+def minibatch_epochs(loss_fn, tx, params, opt, data, key, epochs: int, minibatches: int):
+    """`epochs` shuffled passes of `minibatches` optimiser steps of `tx` on
+    loss_fn(params, minibatch of `data`) (a pytree with a leading sample axis; a
+    remainder that does not fill a minibatch is left out of that epoch).
+    Returns (params, opt state, losses [epochs, minibatches])."""
+    n = jax.tree.leaves(data)[0].shape[0]
+    mb = n // minibatches
+
+    def minibatch(carry, idx):
+        params, opt = carry
+        loss, grads = jax.value_and_grad(loss_fn)(
+            params, jax.tree.map(lambda x: x[idx], data)
+        )
+        updates, opt = tx.update(grads, opt, params)
+        return (optax.apply_updates(params, updates), opt), loss
+
+    def epoch(carry, _):
+        params, opt, key = carry
+        key, k_perm = jax.random.split(key)
+        perm = jax.random.permutation(k_perm, n)[: mb * minibatches]
+        (params, opt), losses = jax.lax.scan(
+            minibatch, (params, opt), perm.reshape(minibatches, mb)
+        )
+        return (params, opt, key), losses
+
+    # The key rides in the carry: jax 0.10.2's key-reuse checker wrongly flags a
+    # vmapped scan over an array of keys (its xs) as reusing them.
+    (params, opt, _), losses = jax.lax.scan(epoch, (params, opt, key), None, epochs)
+    return params, opt, losses
+
+
 class GaussianActorCritic:
     """A Gaussian policy with a state-independent log-std over raw (unclipped) actions,
     and a value net fitted by Adam. The env clips actions to its bounds; the policy's
@@ -258,46 +294,28 @@ class GaussianActorCritic:
         """`value_epochs` shuffled passes of `value_minibatches` Adam steps on the MSE
         between V(s) and the returns. Returns (params, opt state, mean loss)."""
         cfg = self.cfg
-        n = obs.shape[0]
-        mb = n // cfg.value_minibatches
 
-        def loss_fn(params, o, r):
+        def loss_fn(params, data):
+            o, r = data
             return jnp.mean((self.value(params, o) - r) ** 2)
 
-        def minibatch(carry, idx):
-            params, opt = carry
-            loss, grads = jax.value_and_grad(loss_fn)(params, obs[idx], ret[idx])
-            updates, opt = self.value_tx.update(grads, opt, params)
-            return (optax.apply_updates(params, updates), opt), loss
-
-        def epoch(carry, _):
-            params, opt, key = carry
-            key, k_perm = jax.random.split(key)
-            perm = jax.random.permutation(k_perm, n)[: mb * cfg.value_minibatches]
-            (params, opt), losses = jax.lax.scan(
-                minibatch, (params, opt), perm.reshape(cfg.value_minibatches, mb)
-            )
-            return (params, opt, key), losses
-
-        # The key rides in the carry: jax 0.10.2's key-reuse checker wrongly flags a
-        # vmapped scan over an array of keys (its xs) as reusing them.
-        (value, opt, _), losses = jax.lax.scan(
-            epoch, (value, opt, key), None, cfg.value_epochs
+        value, opt, losses = minibatch_epochs(
+            loss_fn, self.value_tx, value, opt, (obs, ret), key,
+            cfg.value_epochs, cfg.value_minibatches,
         )
         return value, opt, jnp.mean(losses)
 
-    def fit_value(self, value: dict, opt: optax.OptState, obs, ret, key):
+    def fit_value(self, value: dict, opt: optax.OptState, obs, ret, key,
+                  name: str = "value"):
         """`value_step`, except that a non-finite result (a bad batch cannot raise in
         jitted code) keeps the old net, so it cannot poison the rest of the run.
-        Returns (params, opt state, metrics)."""
+        Returns (params, opt state, metrics `loss/<name>`, `train/<name>_rejected`)."""
         new, new_opt, loss = self.value_step(value, opt, obs, ret, key)
-        finite = jnp.all(
-            jnp.array([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(new)])
-        ) & jnp.isfinite(loss)
+        finite = all_finite(new) & jnp.isfinite(loss)
         keep = lambda n, o: jnp.where(finite, n, o)
         metrics = {
-            "loss/value": jnp.where(finite, loss, 0.0),
-            "train/value_rejected": 1.0 - finite.astype(jnp.float32),
+            f"loss/{name}": jnp.where(finite, loss, 0.0),
+            f"train/{name}_rejected": 1.0 - finite.astype(jnp.float32),
         }
         return jax.tree.map(keep, new, value), jax.tree.map(keep, new_opt, opt), metrics
 

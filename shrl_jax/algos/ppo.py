@@ -23,11 +23,13 @@ from shrl_jax.algos.on_policy import (
     GaussianActorCritic,
     OnPolicyConfig,
     Rollout,
+    all_finite,
     gaussian_entropy,
     gaussian_kl,
     make_batch,
     make_on_policy_train,
     mean_policy,
+    minibatch_epochs,
     validate_loop,
     validate_on_policy,
 )
@@ -111,38 +113,18 @@ class PPO(GaussianActorCritic):
         """`policy_epochs` shuffled passes of Adam steps on the negated clipped surrogate.
         Returns (policy, opt state, metrics)."""
         cfg = self.cfg
-        n = batch.obs.shape[0]
-        mb = n // cfg.policy_minibatches
 
         def loss_fn(params, b: Batch):
             logp = self.log_prob(params, b.obs, b.action)
             return -clipped_surrogate(logp, b.logp, b.advantage, cfg.clip)
 
-        def minibatch(carry, idx):
-            params, opt = carry
-            loss, grads = jax.value_and_grad(loss_fn)(
-                params, jax.tree.map(lambda x: x[idx], batch)
-            )
-            updates, opt = self.policy_tx.update(grads, opt, params)
-            return (optax.apply_updates(params, updates), opt), loss
-
-        def epoch(carry, _):
-            params, opt, key = carry
-            key, k_perm = jax.random.split(key)
-            perm = jax.random.permutation(k_perm, n)[: mb * cfg.policy_minibatches]
-            (params, opt), losses = jax.lax.scan(
-                minibatch, (params, opt), perm.reshape(cfg.policy_minibatches, mb)
-            )
-            return (params, opt, key), losses
-
         old = jax.lax.stop_gradient(self.dist(policy, batch.obs))
-        (new, new_opt, _), losses = jax.lax.scan(
-            epoch, (policy, opt, key), None, cfg.policy_epochs
+        new, new_opt, losses = minibatch_epochs(
+            loss_fn, self.policy_tx, policy, opt, batch, key,
+            cfg.policy_epochs, cfg.policy_minibatches,
         )
         ratio = jnp.exp(self.log_prob(new, batch.obs, batch.action) - batch.logp)
-        finite = jnp.all(
-            jnp.array([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(new)])
-        )
+        finite = all_finite(new)
         keep = lambda a, b: jnp.where(finite, a, b)
         new = jax.tree.map(keep, new, policy)
         new_opt = jax.tree.map(keep, new_opt, opt)
@@ -191,10 +173,11 @@ UPDATE_METRICS = (
 )
 
 
-def validate(loop: LoopConfig, p: PPOConfig) -> None:
-    """Raises ValueError (one line) for a run config PPO cannot run."""
-    validate_config(p)
-    validate_loop_ppo(loop, p, "ppo")
+def validate(loop: LoopConfig, p: PPOConfig, prefix: str = "ppo") -> None:
+    """Raises ValueError (one line, keys as `prefix.field`) for a run config PPO
+    cannot run."""
+    validate_config(p, prefix)
+    validate_loop_ppo(loop, p, prefix)
 
 
 def make_train(loop: LoopConfig, cfg: PPOConfig, env, shield) -> Trainer:

@@ -184,10 +184,11 @@ class TRPO(GaussianActorCritic):
         return TRPOState(policy=policy, value=value, value_opt=value_opt), metrics
 
 
-def validate(loop: LoopConfig, t: TRPOConfig) -> None:
-    """Raises ValueError (one line) for a run config TRPO cannot run."""
-    validate_config(t)
-    validate_loop(loop, t, "trpo")
+def validate(loop: LoopConfig, t: TRPOConfig, prefix: str = "trpo") -> None:
+    """Raises ValueError (one line, keys as `prefix.field`) for a run config TRPO
+    cannot run."""
+    validate_config(t, prefix)
+    validate_loop(loop, t, prefix)
 
 
 UPDATE_METRICS = (
