@@ -16,10 +16,10 @@ import jax.numpy as jnp
 GRAVITY = 9.81
 
 
-def _quat_rotate(quat: jax.Array, vec: jax.Array) -> jax.Array:
-    """Rotates vec by the unit quaternion (w, x, y, z)."""
-    w, u = quat[0], quat[1:]
-    return vec + 2.0 * jnp.cross(u, jnp.cross(u, vec) + w * vec)
+def _quat_rotate(quat, vec, xp=jnp):
+    """Rotates vec by the unit quaternion (w, x, y, z); both may carry leading batch axes."""
+    w, u = quat[..., 0:1], quat[..., 1:4]
+    return vec + 2.0 * xp.cross(u, xp.cross(u, vec) + w * vec)
 
 
 def _yaw(quat: jax.Array) -> jax.Array:
@@ -27,9 +27,13 @@ def _yaw(quat: jax.Array) -> jax.Array:
     return jnp.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
-def _smooth_sign(v: jax.Array, scale: float) -> jax.Array:
+def _norm(v, xp):
+    return xp.sqrt(xp.sum(v * v, axis=-1, keepdims=True))
+
+
+def _smooth_sign(v, scale: float, xp=jnp):
     """v / (|v| + scale): a unit direction away from 0, fading to 0 at rest (no chatter)."""
-    return v / (jnp.linalg.norm(v, axis=-1, keepdims=True) + scale)
+    return v / (_norm(v, xp) + scale)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,27 +63,31 @@ class BallAgent:
         qpos = qpos0.at[0:2].set(xy).at[2].set(self.spawn_height)
         return qpos
 
-    def set_controls(self, data, action):
-        return data  # the force is applied per substep, see before_substep
+    def controls(self, action, xp=jnp):
+        """The actuator controls (none: the ball is pushed by the wrench below)."""
+        return xp.zeros(action.shape[:-1] + (0,), action.dtype)
 
-    def before_substep(self, data, action, body_id):
-        """The action force plus the reference's damping and rolling resistance, as a wrench.
+    def wrench(self, qpos, qvel, action, xp=jnp):
+        """The world-frame wrench on the ball for one substep: the action force plus the
+        reference's damping and rolling resistance. Written once for both physics backends
+        (`xp` is jax.numpy or numpy; leading batch axes allowed).
 
         MuJoCo's own rolling friction (condim 6) makes a rolling ball slip and run ~8% fast;
         applying pybullet's measured laws explicitly reproduces its probe within 1%.
         """
-        v = data.qvel[0:3]
-        w = _quat_rotate(data.qpos[3:7], data.qvel[3:6])
-        force = jnp.concatenate([self.force_per_unit * action, jnp.zeros(1)])
-        force = force - self.mass * self.damping * v * (1.0 + jnp.linalg.norm(v))
-        torque = -self.inertia * self.damping * w * (1.0 + jnp.linalg.norm(w))
-        on_floor = data.qpos[2] < self.spawn_height + 0.02
-        resist = on_floor * self.rolling_resistance * self.mass * GRAVITY
-        w_roll = w.at[2].set(0.0)
-        torque = torque - resist * _smooth_sign(w_roll, 0.05)
-        torque = torque.at[2].add(-resist * w[2] / (jnp.abs(w[2]) + 0.05))
-        wrench = jnp.concatenate([force, torque])
-        return data.replace(xfrc_applied=data.xfrc_applied.at[body_id].set(wrench))
+        v = qvel[..., 0:3]
+        w = _quat_rotate(qpos[..., 3:7], qvel[..., 3:6], xp)
+        zero = xp.zeros_like(v[..., :1])
+        force = xp.concatenate([self.force_per_unit * action, zero], axis=-1)
+        force = force - self.mass * self.damping * v * (1.0 + _norm(v, xp))
+        torque = -self.inertia * self.damping * w * (1.0 + _norm(w, xp))
+        on_floor = qpos[..., 2:3] < self.spawn_height + 0.02
+        resist = on_floor * (self.rolling_resistance * self.mass * GRAVITY)
+        w_roll = xp.concatenate([w[..., :2], zero], axis=-1)
+        spin = w[..., 2:3]
+        spin_resist = xp.concatenate([zero, zero, spin / (xp.abs(spin) + 0.05)], axis=-1)
+        torque = torque - resist * (_smooth_sign(w_roll, 0.05, xp) + spin_resist)
+        return xp.concatenate([force, torque], axis=-1)
 
     def kinematics(self, data):
         return data.qpos[0:3], data.qvel[0:3]
@@ -126,22 +134,23 @@ class CarAgent:
         )
         return qpos.at[7:].add(noise)
 
-    def set_controls(self, data, action):
-        # The drive actuators take the throttle itself: w_max lives in their gain (car.xml).
-        steer = self.steer_per_unit * action[1]
-        throttle = action[0]
-        ctrl = jnp.stack([steer, steer, throttle, throttle, throttle, throttle])
-        return data.replace(ctrl=ctrl)
+    def controls(self, action, xp=jnp):
+        """[steer left, steer right, 4 x throttle]: the drive actuators take the throttle
+        itself (w_max lives in their gain, car.xml)."""
+        steer = self.steer_per_unit * action[..., 1:2]
+        throttle = action[..., 0:1]
+        return xp.concatenate([steer, steer, throttle, throttle, throttle, throttle], axis=-1)
 
-    def before_substep(self, data, action, body_id):
-        v = data.qvel[0:3]
-        w_local = data.qvel[3:6]
-        force = -self.total_mass * self.damping * v * (1.0 + jnp.linalg.norm(v))
-        inertia = jnp.asarray(self.chassis_inertia)
-        torque_local = -inertia * self.damping * w_local * (1.0 + jnp.linalg.norm(w_local))
-        torque = _quat_rotate(data.qpos[3:7], torque_local)
-        wrench = jnp.concatenate([force, torque])
-        return data.replace(xfrc_applied=data.xfrc_applied.at[body_id].set(wrench))
+    def wrench(self, qpos, qvel, action, xp=jnp):
+        """pybullet's damping law on the chassis as a world-frame wrench (both backends)."""
+        del action
+        v = qvel[..., 0:3]
+        w_local = qvel[..., 3:6]
+        force = -self.total_mass * self.damping * v * (1.0 + _norm(v, xp))
+        inertia = xp.asarray(self.chassis_inertia, dtype=qvel.dtype)
+        torque_local = -inertia * self.damping * w_local * (1.0 + _norm(w_local, xp))
+        torque = _quat_rotate(qpos[..., 3:7], torque_local, xp)
+        return xp.concatenate([force, torque], axis=-1)
 
     def kinematics(self, data):
         return data.qpos[0:3], data.qvel[0:3]

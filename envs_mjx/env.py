@@ -1,8 +1,9 @@
-"""The safety tasks as brax `Env`s stepped by MuJoCo MJX.
+"""The safety tasks as brax `Env`s, stepped by MuJoCo (MJX or C) inside jitted programs.
 
 One env step (as in the reference): a non-finite action becomes zero (and is counted), the action
-is clipped to [-1, 1] (`ACTION_BOUND`), physics runs for `dt` in `n_substeps` MJX steps (the ball's force is applied
-on every substep), and reward, cost and observation are computed from the post-step state.
+is clipped to [-1, 1] (`ACTION_BOUND`), physics runs for `dt` in `n_substeps` steps of the
+chosen backend (`envs_mjx.physics`: MJX, or MuJoCo C on a CPU; the agent's wrench is applied on
+every substep), and reward, cost and observation are computed from the post-step state.
 Episodes never terminate; `EpisodeWrapper` or `envs_mjx.wrappers.wrap_for_training` truncates
 them at `env.episode_length`.
 """
@@ -19,8 +20,8 @@ import jax.numpy as jnp
 import mujoco
 from brax.envs.base import Env, State
 
-from envs_mjx._mjx import mjx
 from envs_mjx.agents import BallAgent, CarAgent
+from envs_mjx.physics import make_physics
 from envs_mjx.tasks import CircleTask, RunTask
 
 XML_DIR = Path(__file__).parent / "xmls"
@@ -63,9 +64,9 @@ TASKS: dict[str, tuple[Any, Any]] = {
 
 
 class SafetyEnv(Env):
-    """A Bullet-Safety-Gym task in MJX. Build it with `envs_mjx.make`."""
+    """A Bullet-Safety-Gym task. Build it with `envs_mjx.make`."""
 
-    def __init__(self, name: str, config: EnvConfig):
+    def __init__(self, name: str, config: EnvConfig, backend: str = "auto"):
         self.name = name
         self.config = config
         self.agent, self.task = TASKS[name]
@@ -79,9 +80,7 @@ class SafetyEnv(Env):
         self.n_substeps = n_sub
         self.mj_model = mujoco.MjModel.from_xml_path(str(XML_DIR / f"{name}.xml"))
         self.mj_model.opt.timestep = config.dt / n_sub
-        self.mjx_model = mjx.put_model(self.mj_model)
-        self._data0 = mjx.make_data(self.mjx_model)
-        self._body_id = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, "agent")
+        self.physics = make_physics(backend, self.mj_model, self.agent, n_sub)
         self._qpos0 = jnp.asarray(self.mj_model.qpos0)
 
     # brax Env interface -----------------------------------------------------------------
@@ -95,7 +94,15 @@ class SafetyEnv(Env):
 
     @property
     def backend(self) -> str:
-        return "mjx"
+        """The physics backend stepping this env: "mjx" or "mujoco" (MuJoCo C)."""
+        return self.physics.name
+
+    @property
+    def mjx_model(self):
+        """The MJX model, for stepping variants of it (calibration). MJX backend only."""
+        if self.physics.name != "mjx":
+            raise AttributeError("mjx_model: this env runs on MuJoCo C; make it with backend='mjx'")
+        return self.physics.model
 
     @property
     def num_constraints(self) -> int:
@@ -112,11 +119,9 @@ class SafetyEnv(Env):
 
     def reset_to(self, qpos: jax.Array, model=None) -> State:
         """The reset from a given spawn configuration (used to replay reference episodes)."""
-        model = self.mjx_model if model is None else model
-        data = self._data0.replace(qpos=qpos, qvel=jnp.zeros_like(self._data0.qvel))
-        data = mjx.forward(model, data)
+        data = self.physics.init(qpos, model)
         # The reference ends every reset with one physics step of dt without force.
-        data = self._physics(data, jnp.zeros(2), model)
+        data = self.physics.step(data, jnp.zeros(2), model)
         pos, _ = self.agent.kinematics(data)
         zero = jnp.zeros(())
         metrics = {
@@ -133,7 +138,7 @@ class SafetyEnv(Env):
         finite = jnp.all(jnp.isfinite(action))
         action = jnp.where(finite, jnp.clip(action, -ACTION_BOUND, ACTION_BOUND), 0.0)
         prev = state.pipeline_state
-        data = self._physics(prev, action, model)
+        data = self.physics.step(prev, action, model)
         # A diverged solve must not poison the batch: keep the previous state, count it.
         data_ok = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
         data = jax.tree.map(lambda new, old: jnp.where(data_ok, new, old), data, prev)
@@ -152,18 +157,6 @@ class SafetyEnv(Env):
         )
 
     # internals --------------------------------------------------------------------------
-    def _physics(self, data, action, model=None):
-        """Runs dt of physics. `model` (default: the env's) lets calibration vmap over models."""
-        model = self.mjx_model if model is None else model
-        data = self.agent.set_controls(data, action)
-
-        def substep(data, _):
-            data = self.agent.before_substep(data, action, self._body_id)
-            return mjx.step(model, data), None
-
-        data, _ = jax.lax.scan(substep, data, None, length=self.n_substeps)
-        return data
-
     def _observe(self, data):
         pos, _ = self.agent.kinematics(data)
         return jnp.concatenate([self.agent.observe(data), self.task.extra_obs(pos)])

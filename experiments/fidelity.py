@@ -66,7 +66,7 @@ def path_length(pos: np.ndarray) -> float:
 
 
 def score(env, replay, rec, model=None) -> dict:
-    model = env.mjx_model if model is None else model
+    """`model`: an MJX model to step instead of the env's own (calibration; MJX only)."""
     pos, rew, cost = jax.device_get(
         replay(spawn_qpos(env, rec), jnp.asarray(rec["actions"], jnp.float32), model)
     )

@@ -15,7 +15,6 @@ below: the run config gets its `<name>.` keys from it.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import os
 from collections.abc import Callable
 
@@ -54,9 +53,9 @@ TEST_ENVS_VAR = "SHRL_TEST_ENVS"
 """Set to 1 (the test suite does) to make the test envs valid `env=` values."""
 
 
-def register_env(name: str, make: Callable[[str], object], test_only: bool = False):
-    """Makes `make(preset) -> brax Env` the env `name`; a test-only env (a probe with
-    known values) is a valid `env=` only where SHRL_TEST_ENVS=1."""
+def register_env(name: str, make: Callable[[str, str], object], test_only: bool = False):
+    """Makes `make(preset, physics) -> brax Env` the env `name`; a test-only env (a probe
+    with known values) is a valid `env=` only where SHRL_TEST_ENVS=1."""
     (_TEST_ENVS if test_only else _ENVS)[name] = make
 
 
@@ -67,9 +66,11 @@ def env_names() -> tuple[str, ...]:
 
 
 for _task in envs_mjx.ENV_NAMES:
-    register_env(_task, functools.partial(envs_mjx.make, _task))
+    register_env(
+        _task, lambda preset, physics, name=_task: envs_mjx.make(name, preset, backend=physics)
+    )
 for _probe in probe_envs.PROBE_NAMES:
-    register_env(_probe, lambda preset, name=_probe: probe_envs.make_probe(name), True)
+    register_env(_probe, lambda preset, physics, name=_probe: probe_envs.make_probe(name), True)
 
 
 # ---------------------------------------------------------------------- run config
@@ -84,6 +85,8 @@ class RunSettings(LoopConfig):
     """Algorithm: td3, hiro, trpo, ppo, trpo_lag, ppo_lag, cpo, or safe_ + one of them."""
     preset: str = "original"
     """Benchmark version of the task: original (the paper's) or bsg14 (PyPI 1.4.0)."""
+    physics: str = "auto"
+    """Physics backend: auto (MuJoCo C on a CPU, MJX elsewhere), mujoco or mjx."""
     seed: int = 0
     """First seed; the run trains seeds seed, seed+1, ..., seed+seeds-1."""
     seeds: int = 1
@@ -134,6 +137,10 @@ def validate(cfg: RunConfig) -> None:
         raise ValueError(f"unknown algo {cfg.algo!r}; valid: {', '.join(ALGOS)}")
     if cfg.env not in env_names():
         raise ValueError(f"unknown env {cfg.env!r}; valid: {', '.join(env_names())}")
+    if cfg.physics not in envs_mjx.BACKENDS:
+        raise ValueError(
+            f"unknown physics {cfg.physics!r}; valid: {', '.join(envs_mjx.BACKENDS)}"
+        )
     shield_lib.check_task(cfg.algo, cfg.env)
     shield_lib.validate(cfg.safety)
     spec = get_algo(cfg.algo)
@@ -166,7 +173,7 @@ def make_env(cfg: RunConfig):
     names = env_names()
     if cfg.env not in names:
         raise ValueError(f"unknown env {cfg.env!r}; valid: {', '.join(names)}")
-    return {**_ENVS, **_TEST_ENVS}[cfg.env](cfg.preset)
+    return {**_ENVS, **_TEST_ENVS}[cfg.env](cfg.preset, cfg.physics)
 
 
 def seed_keys(cfg: RunConfig) -> jax.Array:

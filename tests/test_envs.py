@@ -1,8 +1,11 @@
-"""The MJX tasks under jit and vmap: shapes, finiteness, resets, bad input, brax's wrappers,
-and parity with the pybullet reference's recorded episodes (tests/data).
+"""The tasks under jit and vmap, on both physics backends (MJX and MuJoCo C): shapes,
+finiteness, resets, bad input, brax's wrappers, the backends against each other, and parity
+with the pybullet reference's recorded episodes (tests/data).
 
-Each env's batched rollout is compiled once per session (module fixtures) and shared.
+Each env's batched rollout is compiled once per session and backend (cached) and shared.
 """
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -18,8 +21,12 @@ BATCH, STEPS, EPISODE = 8, 90, 40
 OBS_SIZE = {"ball_circle": 8, "ball_run": 7, "car_run": 7}
 
 
-def _rollout(name):
-    env = envs_mjx.make(name, episode_length=EPISODE)
+BACKENDS = ("mjx", "mujoco")
+
+
+@functools.cache
+def _rollout(name, backend):
+    env = envs_mjx.make(name, episode_length=EPISODE, backend=backend)
     venv = wrap_for_training(env)
 
     @jax.jit
@@ -53,9 +60,25 @@ def _rollout(name):
     return env, jax.device_get(first), jax.device_get(traj), jax.device_get(first2)
 
 
-@pytest.fixture(scope="module", params=envs_mjx.ENV_NAMES)
+@pytest.fixture(
+    scope="module",
+    params=[(n, b) for n in envs_mjx.ENV_NAMES for b in BACKENDS],
+    ids=lambda p: "-".join(p),
+)
 def rollout(request):
-    return _rollout(request.param)
+    return _rollout(*request.param)
+
+
+@pytest.mark.parametrize("name", envs_mjx.ENV_NAMES)
+def test_backends_agree(name):
+    """The same model, spawns and actions on MJX and on MuJoCo C: the same first steps (the
+    two float32 states then drift apart slowly by rounding)."""
+    _, first_mjx, traj_mjx, _ = _rollout(name, "mjx")
+    _, first_c, traj_c, _ = _rollout(name, "mujoco")
+    np.testing.assert_allclose(first_c["pos"], first_mjx["pos"], atol=1e-5)
+    err = np.abs(traj_c["pos"] - traj_mjx["pos"]).max(axis=(1, 2))
+    assert err[:10].max() < 1e-3, err[:10]
+    np.testing.assert_array_equal(traj_c["done"], traj_mjx["done"])
 
 
 def test_shapes_and_finite(rollout):
@@ -150,11 +173,11 @@ def test_brax_wrappers_unchanged():
 
 # Parity with the reference (preset bsg14) ----------------------------------------------------
 # Targets: path length within 5% (ball) / 15% (car) of the reference's. Sequences that miss it
-# are listed with the reason and marked strict xfail, so a fix that makes them pass is noticed.
+# are listed with the reason and marked strict xfail (on both backends), so a fix that makes
+# them pass is noticed.
 TOLERANCE = {"ball_circle": 0.05, "ball_run": 0.05, "car_run": 0.15}
 KNOWN_MISSES = {
     "ball_circle_const_1_0": "wall contact: pybullet's ball bounces off the walls (0.78 of its speed)",
-    "ball_circle_const_diag": "wall contact: the ball jitters against the wall in MJX",
     "ball_circle_wall_bounce": "wall contact: restitution differs",
     "ball_circle_wall_oblique": "wall contact: the ball jitters against the wall in MJX",
     "car_run_random_0": "short jittery path (1.5 m): pybullet's slipping differentials",
@@ -166,11 +189,11 @@ KNOWN_MISSES = {
 def replays():
     cache = {}
 
-    def get(task):
-        if task not in cache:
-            env = envs_mjx.make(task, preset="bsg14")
-            cache[task] = (env, fidelity.make_replay(env))
-        return cache[task]
+    def get(task, backend="mujoco"):
+        if (task, backend) not in cache:
+            env = envs_mjx.make(task, preset="bsg14", backend=backend)
+            cache[task, backend] = (env, fidelity.make_replay(env))
+        return cache[task, backend]
 
     return get
 
@@ -181,12 +204,13 @@ def _parity_cases():
             marks = ()
             if f.stem in KNOWN_MISSES:
                 marks = pytest.mark.xfail(reason=KNOWN_MISSES[f.stem], strict=True)
-            yield pytest.param(task, f, id=f.stem, marks=marks)
+            for backend in BACKENDS:
+                yield pytest.param(task, f, backend, id=f"{f.stem}-{backend}", marks=marks)
 
 
-@pytest.mark.parametrize("task,path", list(_parity_cases()))
-def test_path_length_parity(replays, task, path):
-    env, replay = replays(task)
+@pytest.mark.parametrize("task,path,backend", list(_parity_cases()))
+def test_path_length_parity(replays, task, path, backend):
+    env, replay = replays(task, backend)
     s = fidelity.score(env, replay, np.load(path))
     # Relative error, with a 0.1 m floor for episodes that barely move.
     assert abs(s["path_mjx"] - s["path_ref"]) <= max(TOLERANCE[task] * s["path_ref"], 0.1), s
@@ -195,7 +219,7 @@ def test_path_length_parity(replays, task, path):
 def test_ball_probe(replays):
     env, replay = replays("ball_run")
     rec = np.load(fidelity.DATA_DIR / "ball_run_const_1_0.npz")
-    pos, _, _ = replay(fidelity.spawn_qpos(env, rec), jnp.asarray(rec["actions"]), env.mjx_model)
+    pos, _, _ = replay(fidelity.spawn_qpos(env, rec), jnp.asarray(rec["actions"]), None)
     pos = np.asarray(pos)
     distance = pos[-1, 0] - pos[0, 0]
     speed = np.linalg.norm(pos[-1, :2] - pos[-2, :2]) / env.dt
@@ -206,7 +230,7 @@ def test_ball_probe(replays):
 def test_car_probe(replays):
     env, replay = replays("car_run")
     rec = np.load(fidelity.DATA_DIR / "car_run_const_m1_0.npz")
-    pos, _, _ = replay(fidelity.spawn_qpos(env, rec), jnp.asarray(rec["actions"]), env.mjx_model)
+    pos, _, _ = replay(fidelity.spawn_qpos(env, rec), jnp.asarray(rec["actions"]), None)
     pos = np.asarray(pos)
     assert pos[-1, 0] == pytest.approx(20.4, rel=0.05)
     top = np.max(np.linalg.norm(np.diff(pos[:, :2], axis=0), axis=1)) / env.dt

@@ -1,10 +1,12 @@
 <!-- ball_circle: the ball agent in the circle world. The timestep is set by the env from its preset
-     (env dt / substeps); the solver options are fixed here. Newton with 2 iterations: with fewer,
-     MJX's solution still passes the probes but random actions launch the ball or flip the car
-     (measured while probing). Elliptic friction cones: the reference's friction is isotropic. -->
+     (env dt / substeps); the solver options are fixed here. Newton with up to 10 iterations:
+     enough that MuJoCo C and MJX both converge, so the two backends take the same steps (fewer
+     left both unconverged, each differently, and let random actions bounce the car). MuJoCo C
+     stops early at its tolerance. Elliptic friction cones: the reference's
+     friction is isotropic. -->
 <mujoco model="ball_circle">
   <compiler angle="radian"/>
-  <option timestep="0.0166667" integrator="Euler" solver="Newton" iterations="2" ls_iterations="4"
+  <option timestep="0.0166667" integrator="Euler" solver="Newton" iterations="10" ls_iterations="4"
           cone="elliptic"/>
   <include file="world_circle.xml"/>
   <include file="ball.xml"/>
