@@ -94,7 +94,7 @@ def test_batched_physics_step_has_no_lapack_call():
     """MJX's Newton solver and mass matrix factor with cho_factor: none of it may reach
     jaxlib's LAPACK kernels, whose batch split over the thread pool wedges."""
     assert _runtime.use_native_linalg()
-    env = envs_mjx.make("car_run")
+    env = envs_mjx.make("car_run", backend="mjx")
     states = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), 8))
     text = jax.jit(jax.vmap(env.step)).lower(states, jnp.zeros((8, 2))).as_text()
     assert "lapack" not in text and "cholesky" in jax.make_jaxpr(jax.vmap(env.step))(

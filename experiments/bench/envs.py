@@ -1,8 +1,10 @@
-"""Env throughput: env steps/s of each task against the pybullet reference and MuJoCo C.
+"""Env throughput: env steps/s of each task, on both physics backends (MuJoCo C through
+`mujoco.batch`, MJX), against the pybullet reference and plain MuJoCo C.
 
 Preset bsg14 (the only version the reference package ships), batch 1, 256, 1024 and 4096
 (quick: 1024), uniformly random actions, every substep, restarts included. The batch is
-split over one worker process per core, each on its own core; the table gives the sum.
+split over one worker process per core, each on its own core; the table gives the sum
+and the rate per core.
 Beside it, in the same run: the pybullet reference (one env, if `make reference`
 installed it) and plain MuJoCo C stepping the same MJCF in a single-thread loop. Figures
 are medians of several timed repeats.
@@ -21,6 +23,8 @@ from pathlib import Path
 from experiments.bench.report import ROOT, machine_stamp
 from experiments.bench.report import cores as usable_cores
 
+BACKEND_LABELS = {"mujoco": "MuJoCo C (default on CPU)", "mjx": "MJX"}
+
 REFERENCE_IDS = {
     "ball_circle": "SafetyBallCircle-v0",
     "ball_run": "SafetyBallRun-v0",
@@ -28,7 +32,7 @@ REFERENCE_IDS = {
 }
 
 
-def _worker(task: str, batch: int, steps: int, repeats: int) -> dict:
+def _worker(task: str, backend: str, batch: int, steps: int, repeats: int) -> dict:
     """Times a jitted rollout of `batch` envs in this process."""
     import jax
     import jax.numpy as jnp
@@ -36,7 +40,7 @@ def _worker(task: str, batch: int, steps: int, repeats: int) -> dict:
     import envs_mjx
     from envs_mjx.wrappers import random_rollout, wrap_for_training
 
-    env = envs_mjx.make(task, preset="bsg14")
+    env = envs_mjx.make(task, preset="bsg14", backend=backend)
     venv = wrap_for_training(env)
     rollout = random_rollout(venv, batch, steps)
 
@@ -67,7 +71,7 @@ def _barrier(timeout: float = 600.0) -> None:
         time.sleep(0.05)
 
 
-def mjx_speed(task: str, batch: int, steps: int, repeats: int) -> dict:
+def batched_speed(task: str, backend: str, batch: int, steps: int, repeats: int) -> dict:
     """Env steps/s summed over one pinned worker per core (batch split between them)."""
     cores = usable_cores()[: max(1, min(len(usable_cores()), batch))]
     per = batch // len(cores)
@@ -78,13 +82,13 @@ def mjx_speed(task: str, batch: int, steps: int, repeats: int) -> dict:
     procs = []
     for core in cores:
         cmd = ["taskset", "-c", str(core), sys.executable, "-m", "experiments.bench.envs", "_worker",
-               task, str(per), str(steps), str(repeats)]
+               task, backend, str(per), str(steps), str(repeats)]
         procs.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, cwd=ROOT, env=env))
     results = []
     for p in procs:
         out, _ = p.communicate(timeout=1800)
         if p.returncode != 0:
-            raise RuntimeError(f"benchmark worker for {task} batch {per} failed")
+            raise RuntimeError(f"benchmark worker for {task} ({backend}) batch {per} failed")
         results.append(json.loads(out.strip().splitlines()[-1]))
     # Workers run side by side: sum their per-repeat rates, then take the median.
     summed = [sum(r["rates"][i] for r in results) for i in range(repeats)]
@@ -147,17 +151,22 @@ def bench_envs(quick: bool) -> str:
     for task in REFERENCE_IDS:
         ref = reference_speed(task, 2000 if quick else 5000, 3)
         c_speed = mujoco_c_speed(task, 2000 if quick else 5000, 3)
-        for b in batches:
-            r = mjx_speed(task, b, steps if b > 1 else 10 * steps, repeats)
-            ratio = f"{r['steps_per_s'] / ref:.1f}x" if ref else "n/a"
-            rows.append(
-                f"| {task} | {b} | {r['workers']} | {r['steps_per_s']:,.0f} | {ratio} | "
-                f"{r['compile_s']:.0f} | {ref and f'{ref:,.0f}' or 'not installed'} | {c_speed:,.0f} |"
-            )
-            print(rows[-1], flush=True)
+        for backend in ("mujoco", "mjx"):
+            for b in batches:
+                r = batched_speed(task, backend, b, steps if b > 1 else 10 * steps, repeats)
+                rate, per_core = r["steps_per_s"], r["steps_per_s"] / r["workers"]
+                ratio = f"{rate / ref:.1f}x" if ref else "n/a"
+                rows.append(
+                    f"| {task} | {BACKEND_LABELS[backend]} | {b} | {r['workers']} | {rate:,.0f} | "
+                    f"{per_core:,.0f} | {per_core / c_speed:.2f}x | {ratio} | "
+                    f"{r['compile_s']:.0f} | {ref and f'{ref:,.0f}' or 'not installed'} | "
+                    f"{c_speed:,.0f} |"
+                )
+                print(rows[-1], flush=True)
     header = (
-        "| task | batch | pinned workers | MJX env steps/s | vs reference | compile s "
-        "| pybullet reference, 1 env | MuJoCo C, 1 env |\n|---|---|---|---|---|---|---|---|"
+        "| task | backend | batch | pinned workers | env steps/s | per core | per core vs "
+        "MuJoCo C | vs reference | compile s | pybullet reference, 1 env | MuJoCo C, 1 env |\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|"
     )
     cmd = "python -m experiments.bench envs" + (" quick=true" if quick else "")
     return (
@@ -171,9 +180,11 @@ def bench_envs(quick: bool) -> str:
 
 
 def main(argv: list[str]) -> int:
-    """`_worker TASK BATCH STEPS REPEATS`: one worker of `mjx_speed` (a JSON line)."""
-    task, batch, steps, repeats = argv[1], int(argv[2]), int(argv[3]), int(argv[4])
-    print(json.dumps(_worker(task, batch, steps, repeats)))
+    """`_worker TASK BACKEND BATCH STEPS REPEATS`: one worker of `batched_speed` (a JSON
+    line)."""
+    task, backend = argv[1], argv[2]
+    batch, steps, repeats = int(argv[3]), int(argv[4]), int(argv[5])
+    print(json.dumps(_worker(task, backend, batch, steps, repeats)))
     return 0
 
 
