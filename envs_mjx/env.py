@@ -113,15 +113,22 @@ class SafetyEnv(Env):
         return self.agent.kinematics(state.pipeline_state)[0]
 
     def reset(self, rng: jax.Array) -> State:
+        return self.reset_where(rng, True)
+
+    def reset_where(self, rng: jax.Array, where) -> State:
+        """A reset whose physics runs only where `where` is true (the MuJoCo C backend
+        skips the rest; their states are meaningless and must be discarded). Restarting
+        the finished envs of a batch under vmap computes a reset for every env, so without
+        this every step of a vmapped run would pay a second physics step."""
         key_xy, key_joints = jax.random.split(rng)
         xy = self.task.sample_xy(key_xy)
-        return self.reset_to(self.agent.initial_qpos(xy, key_joints, self._qpos0))
+        return self.reset_to(self.agent.initial_qpos(xy, key_joints, self._qpos0), where=where)
 
-    def reset_to(self, qpos: jax.Array, model=None) -> State:
+    def reset_to(self, qpos: jax.Array, model=None, where=True) -> State:
         """The reset from a given spawn configuration (used to replay reference episodes)."""
         data = self.physics.init(qpos, model)
         # The reference ends every reset with one physics step of dt without force.
-        data = self.physics.step(data, jnp.zeros(2), model)
+        data = self.physics.step(data, jnp.zeros(2), model, active=where)
         pos, _ = self.agent.kinematics(data)
         zero = jnp.zeros(())
         metrics = {

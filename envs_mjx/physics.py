@@ -58,8 +58,10 @@ class MjxPhysics:
         data = self._data0.replace(qpos=qpos, qvel=jnp.zeros_like(self._data0.qvel))
         return mjx.forward(model, data)
 
-    def step(self, data, action: jax.Array, model=None):
-        """`model` (default: the env's) lets calibration vmap over MJX models."""
+    def step(self, data, action: jax.Array, model=None, active=None):
+        """`model` (default: the env's) lets calibration vmap over MJX models. `active` is
+        ignored: XLA computes every lane anyway."""
+        del active
         model = self.model if model is None else model
         data = data.replace(ctrl=self.agent.controls(action))
 
@@ -149,20 +151,28 @@ class MujocoPhysics:
         _no_models(model)
         return self._zero.replace(qpos=qpos.astype(jnp.float32))
 
-    def step(self, state: MujocoState, action: jax.Array, model=None) -> MujocoState:
+    def step(self, state: MujocoState, action: jax.Array, model=None, active=None):
+        """`active` (bool, per simulation): only those are stepped, the others come back
+        as they were (a restart under vmap, whose result is kept only where an episode
+        ended, costs no physics elsewhere)."""
         _no_models(model)
+        active = jnp.ones((), bool) if active is None else jnp.asarray(active, bool)
         shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, jnp.float32), state)
         return jax.pure_callback(
-            self._host_step, shapes, state, action.astype(jnp.float32),
+            self._host_step, shapes, state, action.astype(jnp.float32), active,
             vmap_method="broadcast_all",
         )
 
-    def _host_step(self, state: MujocoState, action: np.ndarray) -> MujocoState:
-        """Steps every simulation of the (possibly nested) batch on the host."""
+    def _host_step(self, state: MujocoState, action: np.ndarray, active) -> MujocoState:
+        """Steps the active simulations of the (possibly nested) batch on the host."""
         lead = state.time.shape
         nsim = int(np.prod(lead, dtype=np.int64))
+        ids = np.flatnonzero(np.broadcast_to(np.asarray(active), lead))
+        if ids.size == 0:
+            return jax.tree.map(lambda x: np.asarray(x, np.float32), state)
         flat = {name: np.asarray(getattr(state, name)).reshape(nsim, -1) for name in _CARRIED}
         action = np.asarray(action, np.float64).reshape(nsim, -1)
+        every = ids.size == nsim
         batch, views = self._pool.acquire(nsim)
         try:
             for name in _CARRIED:
@@ -176,7 +186,7 @@ class MujocoPhysics:
                     views["qpos"], views["qvel"], action, np
                 )
                 try:
-                    batch.step()
+                    batch.step(None if every else ids)
                 except mj_batch.SimulationError as error:  # the others ran on
                     failed[error.ids] = True
             unstable = failed | (batch.warning[:, mujoco.mjtWarning.mjWARN_BADQACC, 1] != warnings)

@@ -44,8 +44,8 @@ class FreshAutoResetWrapper(Wrapper):
         state.info["reset_key"] = keys[:, 1]
 
         def restart(state: State) -> State:
-            fresh = self.env.reset(keys[:, 0])
             done = state.done.astype(bool)
+            fresh = self._fresh_starts(keys[:, 0], done)
 
             def pick(new, old):
                 mask = done.reshape(done.shape + (1,) * (old.ndim - done.ndim))
@@ -64,6 +64,18 @@ class FreshAutoResetWrapper(Wrapper):
         # Episodes of a batch share their length, so restarts are rare: skip the reset's
         # physics on the other steps (under an outer vmap this cond becomes a select).
         return jax.lax.cond(jnp.any(state.done > 0), restart, lambda s: s, state)
+
+
+    def _fresh_starts(self, keys: jax.Array, done: jax.Array) -> State:
+        """Fresh starts for the batch, their physics run only for the finished envs where
+        the task can (`SafetyEnv.reset_where`); the others are discarded by the caller."""
+        task = self.env.unwrapped
+        if not hasattr(task, "reset_where"):
+            return self.env.reset(keys)
+        fresh = jax.vmap(task.reset_where)(keys, done)
+        # What EpisodeWrapper.reset adds that a restart keeps (the rest is _EPISODE_KEYS).
+        fresh.info["steps"] = jnp.zeros(done.shape)
+        return fresh
 
 
 def wrap_for_training(env: Env, episode_length: int | None = None) -> Env:

@@ -258,3 +258,27 @@ def test_no_key_reuse_under_an_outer_vmap():
 
         with pytest.raises(Exception, match="(?i)reuse"):
             jax.jit(reuses).lower(jax.random.key(0))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_restarts_under_an_outer_vmap_equal_single_runs(backend):
+    """Seeds vmapped over the batched env (as the trainer runs them) turn the restart's
+    cond into a select, where the MuJoCo C backend steps only the finished envs' resets:
+    each seed's trajectory, restarts included, must equal its run alone."""
+    venv = wrap_for_training(envs_mjx.make("ball_run", episode_length=5, backend=backend))
+
+    def run(key):
+        state = venv.reset(jax.random.split(key, 3))
+
+        def body(state, k):
+            state = venv.step(state, jax.random.uniform(k, (3, 2), minval=-1, maxval=1))
+            return state, (state.obs, state.done)
+
+        return jax.lax.scan(body, state, jax.random.split(key, 12))[1]
+
+    keys = jax.random.split(jax.random.key(4), 2)
+    obs, done = jax.jit(jax.vmap(run))(keys)
+    assert np.asarray(done).sum() == 2 * 2 * 3  # two restarts per env and seed
+    for i in range(2):
+        alone_obs, _ = jax.jit(run)(keys[i])
+        np.testing.assert_allclose(np.asarray(obs[i]), np.asarray(alone_obs), atol=1e-5)
