@@ -4,7 +4,8 @@
 
 Each episode starts from the reference's own spawn (position, and for the car its steering
 angles), runs the same actions, and is compared on the path length (sum of per-step xy
-displacements), the final position and the per-step reward computed by our formulas from the
+displacements), the mean distance between the two paths step by step (`dev`, relative to the
+reference's path length), the final position and the per-step reward computed by our formulas from the
 reference's states.
 """
 
@@ -22,11 +23,15 @@ import envs_mjx
 
 DATA_DIR = Path(__file__).resolve().parent.parent / "tests" / "data"
 TASK_NAMES = envs_mjx.ENV_NAMES
+FULL_LOCK_TURNS = ("car_run_turn_m1_p1", "car_run_turn_m1_m1", "car_run_turn_p1_p1",
+                   "car_run_turn_p1_m1")
 
 
 def sequence_files(task: str) -> list[Path]:
     files = sorted(Path(p) for p in glob.glob(str(DATA_DIR / f"{task}_*.npz")))
-    return [f for f in files if not f.stem.endswith("_resets") and "carryover" not in f.stem]
+    # Not single episodes from a fresh env: the resets, the carry-over and the stacked wall hits.
+    skip = ("_resets", "_wall_hits")
+    return [f for f in files if not f.stem.endswith(skip) and "carryover" not in f.stem]
 
 
 def spawn_qpos(env, rec) -> jax.Array:
@@ -65,6 +70,32 @@ def path_length(pos: np.ndarray) -> float:
     return float(np.sum(np.linalg.norm(np.diff(pos[:, :2], axis=0), axis=1)))
 
 
+def turning_radius(pos: np.ndarray, skip: int = 40) -> float:
+    """Radius of the least-squares circle through the xy path after `skip` steps (the run-up)."""
+    x, y = pos[skip:, 0], pos[skip:, 1]
+    a = np.stack([2 * x, 2 * y, np.ones_like(x)], axis=1)
+    cx, cy, c = np.linalg.lstsq(a, x**2 + y**2, rcond=None)[0]
+    return float(np.sqrt(c + cx**2 + cy**2))
+
+
+def rebound_ratios(pos: np.ndarray) -> np.ndarray:
+    """Per episode [N, T+1, 3] of a straight push at the x = +11.9 wall: the speed coming back
+    (the second step after the furthest point) over the speed going in (the step before it)."""
+    x = pos[..., 0]
+    k = np.argmax(x, axis=1)
+    i = np.arange(len(x))
+    return (x[i, k + 1] - x[i, k + 2]) / (x[i, k - 1] - x[i, k - 2])
+
+
+def wall_hit_ratios(env, replay, hits, model=None) -> tuple[np.ndarray, np.ndarray]:
+    """(reference, ours) rebound ratios over the stacked wall hits (tests/data/*_wall_hits.npz)."""
+    model = env.mjx_model if model is None else model
+    qpos = spawn_qpos(env, {"spawn_pos": hits["spawn_pos"], "spawn_quat": hits["spawn_quat"]})
+    run = jax.jit(jax.vmap(lambda a: replay(qpos, a, model)[0]))
+    pos = np.asarray(run(jnp.asarray(hits["actions"], jnp.float32)))
+    return rebound_ratios(hits["pos"]), rebound_ratios(pos)
+
+
 def score(env, replay, rec, model=None) -> dict:
     model = env.mjx_model if model is None else model
     pos, rew, cost = jax.device_get(
@@ -72,7 +103,9 @@ def score(env, replay, rec, model=None) -> dict:
     )
     ref_pos = rec["pos"]
     ref_len = path_length(ref_pos)
+    deviation = np.linalg.norm(pos[:, :2] - ref_pos[:, :2], axis=1)
     return {
+        "path_dev": float(deviation.mean()) / max(ref_len, 1e-6),
         "path_ref": ref_len,
         "path_mjx": path_length(pos),
         "path_err": (path_length(pos) - ref_len) / max(ref_len, 1e-6),
@@ -94,7 +127,7 @@ def main(argv: list[str]) -> int:
         if task not in TASK_NAMES:
             print(f"error: unknown task {task!r}; valid: {', '.join(TASK_NAMES)}", file=sys.stderr)
             return 2
-    print(f"{'sequence':<40} {'path ref':>9} {'path mjx':>9} {'err':>7} {'final m':>8} "
+    print(f"{'sequence':<40} {'path ref':>9} {'path mjx':>9} {'err':>7} {'dev':>6} {'final m':>8} "
           f"{'R ref':>8} {'R mjx':>8} {'C ref':>6} {'C mjx':>6}")
     for task in tasks:
         env = envs_mjx.make(task, preset="bsg14")
@@ -102,8 +135,23 @@ def main(argv: list[str]) -> int:
         for f in sequence_files(task):
             s = score(env, replay, np.load(f))
             print(f"{f.stem:<40} {s['path_ref']:9.2f} {s['path_mjx']:9.2f} {100*s['path_err']:6.1f}% "
+                  f"{100*s['path_dev']:5.1f}% "
                   f"{s['final_err_m']:8.2f} {s['return_ref']:8.1f} {s['return_mjx']:8.1f} "
                   f"{s['cost_ref']:6.0f} {s['cost_mjx']:6.0f}")
+        if task == "ball_circle":
+            ref, ours = wall_hit_ratios(env, replay, np.load(DATA_DIR / "ball_circle_wall_hits.npz"))
+            print(f"wall rebound ratio over {len(ref)} hits: reference mean {ref.mean():.3f} "
+                  f"(min {ref.min():.2f}, max {ref.max():.2f}), mjx mean {ours.mean():.3f} "
+                  f"(min {ours.min():.2f}, max {ours.max():.2f})")
+        if task == "car_run":
+            for f in sequence_files(task):
+                if f.stem in FULL_LOCK_TURNS:
+                    rec = np.load(f)
+                    pos = jax.device_get(replay(spawn_qpos(env, rec),
+                                                jnp.asarray(rec["actions"], jnp.float32),
+                                                env.mjx_model))[0]
+                    print(f"turning radius {f.stem}: reference {turning_radius(rec['pos']):.2f} m, "
+                          f"mjx {turning_radius(np.asarray(pos)):.2f} m")
     return 0
 
 

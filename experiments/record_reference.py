@@ -36,6 +36,10 @@ TASKS = {
 EPISODE_STEPS = {"ball_circle": 200, "ball_run": 100, "car_run": 200}
 DT = {"ball_circle": 0.1, "ball_run": 1 / 30, "car_run": 1 / 30}
 N_RESET_SEEDS = 200
+# Ball Circle wall hits: a = [u, 0] for WALL_HIT_PUSH steps, then 0, for each u; 60 steps each.
+WALL_HIT_PUSH = (12, 20)
+WALL_HIT_STEPS = 60
+WALL_HIT_U = 24
 SINE_PERIOD_S = 2.5  # ball sinusoid period (seconds)
 
 
@@ -114,6 +118,10 @@ def sequences(task: str):
         add("const_m05_0", const([-0.5, 0], T), "a=[-0.5,0]: half throttle")
         add("turn_m1_p1", const([-1, 1], T), "a=[-1,1]: full throttle and steering")
         add("turn_m05_m05", const([-0.5, -0.5], T), "a=[-0.5,-0.5]")
+        # Full steering lock both ways, forward (a0 = +1, toward the car's front) and reverse.
+        add("turn_m1_m1", const([-1, -1], T), "a=[-1,-1]: reverse, full lock to the other side")
+        add("turn_p1_p1", const([1, 1], T), "a=[+1,+1]: forward, full throttle and lock")
+        add("turn_p1_m1", const([1, -1], T), "a=[+1,-1]: forward, full lock to the other side")
         add("steer_step_throttle0", steer_step(0.0, T),
             "steering +1 x10, 0 x10, -1 x10, then 0; throttle 0")
         add("steer_step_throttle_m1", steer_step(-1.0, T),
@@ -131,6 +139,30 @@ def sequences(task: str):
             " the reset's settling step keeps the last motor commands",
             warm=const([-1, 1], T))
     return s
+
+
+def wall_hit_actions():
+    """[N, WALL_HIT_STEPS, 2]: straight pushes toward the x = +11.9 wall at a spread of speeds.
+
+    Where in a physics substep the ball reaches the wall changes how fast it comes back (see
+    tests/data/README.md), so one hit says little: the spread of push strengths samples that
+    timing evenly (approach speeds 2-8 m/s).
+    """
+    rows = []
+    for n in WALL_HIT_PUSH:
+        for u in np.linspace(0.55 if n == WALL_HIT_PUSH[0] else 0.5, 1.0, WALL_HIT_U):
+            rows.append(piecewise([(n, [u, 0.0]), (1, [0.0, 0.0])], WALL_HIT_STEPS))
+    return np.stack(rows)
+
+
+def record_wall_hits() -> dict:
+    """Many short Ball Circle episodes (reset seed 0) that hit the wall once: stacked arrays."""
+    acts = wall_hit_actions()
+    eps = [ref.record(TASKS["ball_circle"], a, 0) for a in acts]
+    out = {k: np.stack([e[k] for e in eps]) for k in ("pos", "vel", "ang_vel", "actions")}
+    for k in ("spawn_pos", "spawn_quat", "env_id", "dt", "seed", "physics_dt", "substeps"):
+        out[k] = eps[0][k]
+    return out
 
 
 def _save(path, data: dict, description: str, versions: dict):
@@ -165,6 +197,10 @@ def main() -> None:
         r = ref.record_resets(env_id, range(N_RESET_SEEDS))
         desc = f"post-reset state: np.random.seed(s); reset(); s < {N_RESET_SEEDS}"
         _save(os.path.join(OUT_DIR, f"{task}_resets.npz"), r, desc, versions)
+    hits = record_wall_hits()
+    _save(os.path.join(OUT_DIR, "ball_circle_wall_hits.npz"), hits,
+          f"{len(hits['actions'])} wall hits: a=[u,0] for {WALL_HIT_PUSH} steps, then 0",
+          versions)
     # Carry-over: a first reset vs the same seed's reset after an episode of [-1,1].
     fresh = np.load(os.path.join(OUT_DIR, "car_run_const_m1_0.npz"))
     carry = np.load(os.path.join(OUT_DIR, "car_run_carryover_m1_p1.npz"))

@@ -20,6 +20,7 @@ TASKS = {
                   "random_2", "clip"]),
     "car_run": ("SafetyCarRun-v0", 200, 7,
                 ["const_m1_0", "const_p1_0", "const_m05_0", "turn_m1_p1", "turn_m05_m05",
+                 "turn_m1_m1", "turn_p1_p1", "turn_p1_m1",
                  "steer_step_throttle0", "steer_step_throttle_m1", "throttle_release",
                  "sine", "clip", "random_0", "random_1", "carryover_m1_p1"]),
 }
@@ -111,6 +112,20 @@ def test_ball_probe_matches_reference_page():
     dist = float(d["pos"][100, 0] - d["pos"][0, 0])
     assert speed == pytest.approx(11.77, rel=0.01)
     assert dist == pytest.approx(27.7, rel=0.01)
+
+
+def test_wall_hits_rebound_spread():
+    """pybullet's ball comes back from a wall at 0.9 x (its depth past the wall after the last
+    1/60 s substep) / (one substep's travel): the ratio spreads over hits of similar speed."""
+    d = _load("ball_circle_wall_hits")
+    assert d["pos"].shape == (48, 61, 3) and d["actions"].shape == (48, 60, 2)
+    x = d["pos"][..., 0]
+    k = np.argmax(x, axis=1)
+    assert np.all(x.max(axis=1) > 11.2) and np.all(k + 2 < x.shape[1])
+    i = np.arange(len(x))
+    ratio = (x[i, k + 1] - x[i, k + 2]) / (x[i, k - 1] - x[i, k - 2])
+    assert ratio.min() < 0.1 and ratio.max() > 0.75
+    assert 0.3 < ratio.mean() < 0.45
 
 
 def test_total_size_small():
