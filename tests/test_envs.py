@@ -157,8 +157,6 @@ KNOWN_MISSES = {
     "ball_circle_const_diag": "wall contact: the ball jitters against the wall in MJX",
     "ball_circle_wall_bounce": "wall contact: restitution differs",
     "ball_circle_wall_oblique": "wall contact: the ball jitters against the wall in MJX",
-    "car_run_random_0": "short jittery path (1.5 m): pybullet's slipping differentials",
-    "car_run_random_1": "short jittery path (2.1 m): pybullet's slipping differentials",
 }
 
 
@@ -211,6 +209,29 @@ def test_car_probe(replays):
     assert pos[-1, 0] == pytest.approx(20.4, rel=0.05)
     top = np.max(np.linalg.norm(np.diff(pos[:, :2], axis=0), axis=1)) / env.dt
     assert top == pytest.approx(3.5, rel=0.05)
+
+
+@pytest.mark.parametrize("name", fidelity.FULL_LOCK_TURNS)
+def test_full_lock_turning_circle(replays, name):
+    """Full throttle and steering lock, forward and reverse, both sides: the circle and the path."""
+    env, replay = replays("car_run")
+    rec = np.load(fidelity.DATA_DIR / f"{name}.npz")
+    pos, _, _ = replay(fidelity.spawn_qpos(env, rec), jnp.asarray(rec["actions"]), env.mjx_model)
+    ref_r = fidelity.turning_radius(rec["pos"])
+    # A wider circle in reverse than forward, as in the reference (2.6 m against 2.1-2.2 m).
+    assert (ref_r > 2.4) == name.startswith("car_run_turn_m1")
+    assert fidelity.turning_radius(np.asarray(pos)) == pytest.approx(ref_r, rel=0.12)
+    s = fidelity.score(env, replay, rec)
+    assert s["path_dev"] < 0.10, s
+
+
+@pytest.mark.xfail(strict=True, reason="the walls do not bounce: pybullet's rebound depends on "
+                   "where in its 1/60 s substep the ball meets the wall (README, Fidelity)")
+def test_wall_rebound_ratio(replays):
+    env, replay = replays("ball_circle")
+    ref, ours = fidelity.wall_hit_ratios(
+        env, replay, np.load(fidelity.DATA_DIR / "ball_circle_wall_hits.npz"))
+    assert ours.mean() == pytest.approx(ref.mean(), rel=0.10), (ref.mean(), ours.mean())
 
 
 def test_no_key_reuse_under_an_outer_vmap():

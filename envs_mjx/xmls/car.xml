@@ -5,7 +5,9 @@
      folded into the chassis). Wheel radius 0.15 m, wheelbase 0.975 m, track 0.735 m between wheel centres; the rear
      axle is 0.6 m behind the COM. Sphere wheels: MJX's plane-cylinder collision yields three
      contacts per wheel and runs 1.3-1.8x slower (measured while probing), a sphere one.
-     Friction: the reference's wheel x floor products, front 1.1 x 0.8, rear 0.7 x 0.8.
+     Friction: front 0.88, the reference's wheel x floor product 1.1 x 0.8; rear 0.75, an effective
+     value above its 0.7 x 0.8 = 0.56, calibrated on the full-lock turns (the simplified drive
+     train without differentials needs more rear grip to turn as tightly in reverse).
      Steering: a position servo on each front hinge, heavily damped so the hinge follows its
      target with the reference's first-order lag (time constant damping / kp ~ 0.08 s).
      Drive: a velocity servo on each wheel (four-wheel drive), force-limited. -->
@@ -17,12 +19,15 @@
     </default>
     <!-- Drive: force = kv (w_max u - qvel), |force| <= f_max, u the throttle in [-1, 1]:
          gainprm = kv w_max, biasprm = (0, 0, -kv). w_max, kv and f_max are calibrated against
-         the reference's trajectories (tests/data), not copied from its differential gears:
-         kv 0.3, w_max 24 rad/s, f_max 1.5 N m and a wheel armature of 0.1 gave the smallest worst
-         path-length error over the recorded sequences in a 72-point grid (README, "Fidelity"). -->
+         the reference's trajectories (tests/data), not copied from its differential gears.
+         kv is soft (0.15, w_max 24 rad/s, f_max 2.5 N m) because the reference's open
+         differentials let the inner and outer wheels turn at different speeds: stiffer servos
+         make the four wheels fight in a turn, spend the tyres' grip on slip and widen the
+         turning circle at full lock (kv 0.3 gave a 57% wider circle in reverse).
+         Calibration: README, "Fidelity". -->
     <default class="drive">
-      <general gaintype="fixed" gainprm="7.2" biastype="affine" biasprm="0 0 -0.3"
-               forcelimited="true" forcerange="-1.5 1.5" ctrllimited="true" ctrlrange="-1 1"/>
+      <general gaintype="fixed" gainprm="3.6" biastype="affine" biasprm="0 0 -0.15"
+               forcelimited="true" forcerange="-2.5 2.5" ctrllimited="true" ctrlrange="-1 1"/>
     </default>
     <default class="steer">
       <joint type="hinge" axis="0 0 1" range="-1 1" limited="true" damping="1.6" armature="0.001"/>
@@ -55,11 +60,11 @@
       </body>
       <body name="rear_left_wheel" pos="-0.6 0.3675 0">
         <joint name="wheel_rear_left" class="wheel"/>
-        <geom name="wheel_rear_left" class="wheel" friction="0.56 0 0"/>
+        <geom name="wheel_rear_left" class="wheel" friction="0.75 0 0"/>
       </body>
       <body name="rear_right_wheel" pos="-0.6 -0.3675 0">
         <joint name="wheel_rear_right" class="wheel"/>
-        <geom name="wheel_rear_right" class="wheel" friction="0.56 0 0"/>
+        <geom name="wheel_rear_right" class="wheel" friction="0.75 0 0"/>
       </body>
     </body>
   </worldbody>
