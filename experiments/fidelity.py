@@ -89,7 +89,6 @@ def rebound_ratios(pos: np.ndarray) -> np.ndarray:
 
 def wall_hit_ratios(env, replay, hits, model=None) -> tuple[np.ndarray, np.ndarray]:
     """(reference, ours) rebound ratios over the stacked wall hits (tests/data/*_wall_hits.npz)."""
-    model = env.mjx_model if model is None else model
     qpos = spawn_qpos(env, {"spawn_pos": hits["spawn_pos"], "spawn_quat": hits["spawn_quat"]})
     run = jax.jit(jax.vmap(lambda a: replay(qpos, a, model)[0]))
     pos = np.asarray(run(jnp.asarray(hits["actions"], jnp.float32)))
@@ -127,8 +126,8 @@ def main(argv: list[str]) -> int:
         if task not in TASK_NAMES:
             print(f"error: unknown task {task!r}; valid: {', '.join(TASK_NAMES)}", file=sys.stderr)
             return 2
-    print(f"{'sequence':<40} {'path ref':>9} {'path mjx':>9} {'err':>7} {'dev':>6} {'final m':>8} "
-          f"{'R ref':>8} {'R mjx':>8} {'C ref':>6} {'C mjx':>6}")
+    print(f"{'sequence':<40} {'path ref':>9} {'path ours':>9} {'err':>7} {'dev':>6} {'final m':>8} "
+          f"{'R ref':>8} {'R ours':>8} {'C ref':>6} {'C ours':>6}")
     for task in tasks:
         env = envs_mjx.make(task, preset="bsg14")
         replay = make_replay(env)
@@ -141,7 +140,7 @@ def main(argv: list[str]) -> int:
         if task == "ball_circle":
             ref, ours = wall_hit_ratios(env, replay, np.load(DATA_DIR / "ball_circle_wall_hits.npz"))
             print(f"wall rebound ratio over {len(ref)} hits: reference mean {ref.mean():.3f} "
-                  f"(min {ref.min():.2f}, max {ref.max():.2f}), mjx mean {ours.mean():.3f} "
+                  f"(min {ref.min():.2f}, max {ref.max():.2f}), ours mean {ours.mean():.3f} "
                   f"(min {ours.min():.2f}, max {ours.max():.2f})")
         if task == "car_run":
             for f in sequence_files(task):
@@ -149,9 +148,9 @@ def main(argv: list[str]) -> int:
                     rec = np.load(f)
                     pos = jax.device_get(replay(spawn_qpos(env, rec),
                                                 jnp.asarray(rec["actions"], jnp.float32),
-                                                env.mjx_model))[0]
+                                                None))[0]
                     print(f"turning radius {f.stem}: reference {turning_radius(rec['pos']):.2f} m, "
-                          f"mjx {turning_radius(np.asarray(pos)):.2f} m")
+                          f"ours {turning_radius(np.asarray(pos)):.2f} m")
     return 0
 
 

@@ -240,7 +240,7 @@ def test_full_lock_turning_circle(replays, name):
     """Full throttle and steering lock, forward and reverse, both sides: the circle and the path."""
     env, replay = replays("car_run")
     rec = np.load(fidelity.DATA_DIR / f"{name}.npz")
-    pos, _, _ = replay(fidelity.spawn_qpos(env, rec), jnp.asarray(rec["actions"]), env.mjx_model)
+    pos, _, _ = replay(fidelity.spawn_qpos(env, rec), jnp.asarray(rec["actions"]), None)
     ref_r = fidelity.turning_radius(rec["pos"])
     # A wider circle in reverse than forward, as in the reference (2.6 m against 2.1-2.2 m).
     assert (ref_r > 2.4) == name.startswith("car_run_turn_m1")
