@@ -13,11 +13,18 @@ checkpoint); `cores=` places the command on those cores (taskset), one XLA devic
 
 from __future__ import annotations
 
+import ctypes
 import os
+import signal
 import subprocess
 import sys
 
 from experiments.cli import parse_overrides
+
+try:  # Linux only; elsewhere the command outlives a killed supervisor
+    _PRCTL = ctypes.CDLL(None, use_errno=True).prctl
+except (AttributeError, OSError):
+    _PRCTL = None
 
 
 def placed_command(cmd: list[str], cores: str | None) -> list[str]:
@@ -27,14 +34,59 @@ def placed_command(cmd: list[str], cores: str | None) -> list[str]:
     return ["taskset", "-c", cores, *cmd]
 
 
-def placed_env(cores: str | None) -> dict:
-    """The environment for a placed command: one XLA CPU device per core it owns."""
+def placed_env(cores: str | None, devices: int | None = None) -> dict:
+    """The environment for a placed command: one XLA CPU device per core it owns.
+
+    `devices` gives the count where the cores are a number, not a list (a Ray task
+    asks the cluster for CPUs, and Ray does not say which cores they are)."""
     env = dict(os.environ)
-    if cores is not None and "JAX_NUM_CPU_DEVICES" not in env:
-        n = sum(len(range(int(a), int(b or a) + 1))
-                for a, _, b in (part.partition("-") for part in cores.split(",")))
-        env["JAX_NUM_CPU_DEVICES"] = str(n)
+    if "JAX_NUM_CPU_DEVICES" in env:
+        return env
+    if cores is not None:
+        devices = sum(len(range(int(a), int(b or a) + 1))
+                      for a, _, b in (part.partition("-") for part in cores.split(",")))
+    if devices is not None:
+        env["JAX_NUM_CPU_DEVICES"] = str(devices)
     return env
+
+
+def _die_with_parent() -> None:
+    """Runs in the child before exec: SIGKILL it when its supervisor dies.
+
+    A supervisor killed outright (a Ray worker lost with its node, `kill -9`) cannot end
+    its command; a command left running would write into the run directory beside the
+    restarted one."""
+    _PRCTL(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+
+
+def supervise(cmd: list[str], cores: str | None = None, devices: int | None = None,
+              timeout: float = 0.0, retries: int = 0, append: list[str] = (),
+              stdout=None, env: dict | None = None, log=None) -> int:
+    """Runs `cmd` (placed on `cores`), restarting it after a hang; returns its exit code.
+
+    124 when it outlives `timeout` seconds (0: no limit); a command that ends with the
+    watchdog's hang code is started again, at most `retries` times, with the `append`
+    words added. `env` entries are added to the command's environment."""
+    from shrl_jax.watchdog import HANG_EXIT_CODE
+
+    log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+    child_env = {**placed_env(cores, devices), **(env or {})}
+    for attempt in range(retries + 1):
+        proc = subprocess.Popen(placed_command(cmd, cores), env=child_env, stdout=stdout,
+                                stderr=subprocess.STDOUT if stdout else None,
+                                preexec_fn=_die_with_parent if _PRCTL else None)
+        try:
+            code = proc.wait(timeout=timeout or None)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            log(f"error: {' '.join(cmd)} exceeded {timeout:.0f} s and was killed")
+            return 124
+        if code != HANG_EXIT_CODE or attempt == retries:
+            return code
+        log(f"launch: hang detected, restarting ({attempt + 1}/{retries})")
+        cmd = cmd + [w for w in append if w not in cmd]
+    return code
 
 
 DEFAULTS = {"cores": "", "timeout": 0.0, "retries": 0, "retry_append": ""}
@@ -57,24 +109,9 @@ def main(argv: list[str]) -> int:
     if not cmd:
         print("error: no command given after --", file=sys.stderr)
         return 2
-    cores = opts["cores"] or None
     append = [w for w in opts["retry_append"].split(",") if w]
-    from shrl_jax.watchdog import HANG_EXIT_CODE
-
-    for attempt in range(opts["retries"] + 1):
-        try:
-            code = subprocess.run(placed_command(cmd, cores), env=placed_env(cores),
-                                  timeout=opts["timeout"] or None).returncode
-        except subprocess.TimeoutExpired:
-            print(f"error: {' '.join(cmd)} exceeded {opts['timeout']:.0f} s and was killed",
-                  file=sys.stderr)
-            return 124
-        if code != HANG_EXIT_CODE or attempt == opts["retries"]:
-            return code
-        print(f"launch: hang detected, restarting ({attempt + 1}/{opts['retries']})",
-              file=sys.stderr)
-        cmd = cmd + [w for w in append if w not in cmd]
-    return code
+    return supervise(cmd, cores=opts["cores"] or None, timeout=opts["timeout"],
+                     retries=opts["retries"], append=append)
 
 
 if __name__ == "__main__":

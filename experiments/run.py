@@ -9,6 +9,17 @@ Every field of `shrl_jax.registry.RunConfig` is an option, nested ones dotted (`
 `help` prints the resolved config with each field's doc. Bad input ends with a one-line error
 and exit status 1. The run directory holds config.json, metrics.csv, checkpoints/, curve.png
 and, once the run has finished, summary.json (see `shrl_jax.runner`).
+
+One run over several processes (hosts), its seeds split over all their devices: the same
+command on each host, with `jax.distributed`'s three settings (README, "More than one
+machine"):
+
+    python -m experiments.run seeds=8 ... coordinator=HOST0:PORT num_processes=2 process_id=0
+    python -m experiments.run seeds=8 ... coordinator=HOST0:PORT num_processes=2 process_id=1
+    srun python -m experiments.run seeds=8 ... coordinator=auto    # SLURM (or Open MPI)
+
+Process 0 hosts the coordinator (listening on HOST0:PORT only) and alone writes and reads
+the run directory; the others take their config from it and write nothing.
 """
 
 from __future__ import annotations
@@ -37,8 +48,60 @@ RUNS_DIR = "runs"
 """Where runs without out= go (relative to the working directory)."""
 
 
+DISTRIBUTED = {"coordinator": "", "num_processes": 1, "process_id": 0}
+DISTRIBUTED_DOCS = {
+    "coordinator": "HOST:PORT of process 0, where jax.distributed's coordinator listens "
+                   "(auto: detected under SLURM or Open MPI; default: one process)",
+    "num_processes": "processes of a run over several hosts",
+    "process_id": "this process's index, 0 to num_processes - 1 (0 writes the files)",
+}
+"""The settings of a run over several processes: not part of the config (config.json)."""
+
+
 def _print(*args):
     print(*args, flush=True)
+
+
+def parse_distributed(argv: list[str]) -> tuple[dict, list[str]]:
+    """(jax.distributed settings, the other words); a one-line error for bad ones."""
+    own = [a for a in argv if a.partition("=")[0] in DISTRIBUTED]
+    dist = parse_overrides(own, DISTRIBUTED, DISTRIBUTED_DOCS)
+    given = {a.partition("=")[0] for a in own}
+    coord, n, i = dist["coordinator"], dist["num_processes"], dist["process_id"]
+    if coord and coord != "auto":
+        host, _, port = coord.rpartition(":")
+        if not host or not port.isdigit():
+            raise SystemExit(f"error: coordinator must be HOST:PORT or auto, got {coord!r}")
+    if not coord and (given - {"coordinator"}):
+        raise SystemExit(f"error: num_processes={n} process_id={i} need "
+                         "coordinator=HOST:PORT (or coordinator=auto under SLURM)")
+    if n < 1 or i >= n:
+        raise SystemExit(f"error: process_id must be in 0..{n - 1} for num_processes={n}, "
+                         f"got {i}")
+    dist["given"] = given
+    return dist, [a for a in argv if a not in own]
+
+
+def start_distributed(dist: dict) -> None:
+    """jax.distributed.initialize with the settings, before any computation."""
+    if not dist["coordinator"]:
+        return
+    import jax
+
+    if dist["coordinator"] == "auto":
+        # The cluster's environment (SLURM, Open MPI) gives what the user did not.
+        kwargs = {k: dist[k] for k in ("num_processes", "process_id") if k in dist["given"]}
+    else:
+        # The coordinator listens on the address the others dial, not on every interface.
+        kwargs = dict(coordinator_address=dist["coordinator"],
+                      coordinator_bind_address=dist["coordinator"],
+                      num_processes=dist["num_processes"], process_id=dist["process_id"])
+    try:
+        jax.distributed.initialize(**kwargs)
+    except (RuntimeError, ValueError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise SystemExit(f"error: jax.distributed.initialize failed "
+                         f"(coordinator={dist['coordinator']}): {first}") from None
 
 
 def parse(argv: list[str]) -> tuple[RunConfig, set[str], bool]:
@@ -128,25 +191,57 @@ def prepare_dir(cfg: RunConfig, given: set[str]) -> tuple[RunConfig, Path]:
 
 
 def main(argv: list[str]) -> int:
+    dist, argv = parse_distributed(argv)
     cfg, given, want_help = parse(argv)
     try:
         validate(cfg)
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
     if want_help:
+        for key, value in DISTRIBUTED.items():
+            _print(f"{key}={value}  # {DISTRIBUTED_DOCS[key]}")
         return 0
-    cfg, out = prepare_dir(cfg, given)
-    if cfg.resume and (out / "summary.json").exists():
+    start_distributed(dist)
+    from shrl_jax.sharding import broadcast_text, check_seeds, is_writer
+
+    try:
+        check_seeds(cfg.seeds)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    # Process 0 prepares the directory; every process then runs its config, or ends
+    # with its error.
+    outcome = {"error": "", "config": None, "complete": ""}
+    if is_writer():
+        try:
+            cfg, out = prepare_dir(cfg, given)
+            outcome["config"] = configs.to_dict(cfg)
+            if cfg.resume and (out / "summary.json").exists():
+                outcome["complete"] = (out / "summary.json").read_text().strip()
+        except SystemExit as e:
+            outcome["error"] = str(e)
+    outcome = json.loads(broadcast_text(json.dumps(outcome)))
+    if outcome["error"]:
+        raise SystemExit(outcome["error"])
+    cfg = configs.from_dict(RunConfig, outcome["config"])
+    out = Path(cfg.out)
+    if outcome["complete"]:
         _print(f"{out} is already complete:")
-        _print((out / "summary.json").read_text().strip())
+        _print(outcome["complete"])
         return 0
 
     from shrl_jax.runner import Run
 
-    _print(f"run directory: {out}")
+    import jax
+
+    where = (f" (process {jax.process_index()} of {jax.process_count()})"
+             if jax.process_count() > 1 else "")
+    _print(f"run directory: {out}{where}")
     summary = Run(cfg, out, log=_print).run(resume=cfg.resume)
-    _print("summary: " + json.dumps(summary))
-    _print(f"done: {out}/metrics.csv, {out}/curve.png, {out}/summary.json")
+    if is_writer():
+        _print("summary: " + json.dumps(summary))
+        _print(f"done: {out}/metrics.csv, {out}/curve.png, {out}/summary.json")
+    else:
+        _print(f"done{where}: process 0 wrote {out}")
     return 0
 
 

@@ -7,10 +7,16 @@
     python -m experiments.sweep help
 
 Each cell (one algorithm on one task) is one `experiments.run` with its seeds vmapped,
-`workers` cells side by side, each placed on a core of its own (independent cells scale
-better as processes than as devices sharing one thread pool), supervised by
-`experiments.launch` (a wall-clock limit; restarted from its last checkpoint if its
-watchdog reports a stall).
+supervised by `experiments.launch` (a wall-clock limit; restarted from its last
+checkpoint if its watchdog reports a stall). `backend=local` (the default) runs `workers`
+cells side by side, each placed on `cell_cores` cores of its own (independent cells scale
+better as processes than as devices sharing one thread pool); `backend=ray` makes each
+cell a Ray task asking for `cell_cores` CPUs (`experiments.ray_cells`; Ray retries a cell
+whose worker died, and the run resumes from its last checkpoint):
+
+    python -m experiments.sweep backend=ray                 # a private cluster on 127.0.0.1
+    python -m experiments.sweep backend=ray address=auto    # the cluster `ray start` made
+    python -m experiments.sweep backend=ray address=HEAD_IP:6379 cell_cores=4
 The sweep is resumable cell by cell: a cell whose run directory holds summary.json is
 done and skipped, an unfinished one is resumed from its last checkpoint. Any other
 `key=value` that `experiments.run` accepts (e.g. `hiro.eta=0.2`, `steps=100000`) is passed
@@ -51,6 +57,9 @@ DEFAULTS = {
     "budget": 1.0,
     "cell_timeout": 3600,
     "report": False,
+    "backend": "local",
+    "address": "",
+    "cell_cores": 1,
 }
 DOCS = {
     "preset": "benchmark version: original (the paper's) or bsg14",
@@ -59,11 +68,16 @@ DOCS = {
     "algos": "comma-separated algorithms",
     "envs": "comma-separated tasks",
     "out": "sweep folder (default sweeps/<preset>)",
-    "workers": "cells run side by side, each pinned to its own core",
+    "workers": "cells run side by side (backend=ray: the size of a private local cluster)",
     "budget": "multiplies every cell's env steps (the algorithm's run default for the task)",
     "cell_timeout": "seconds after which a cell's run is killed (it can be resumed)",
     "report": "only rebuild figure3.png and RESULTS.md from the cells on disk",
+    "backend": "where the cells run: local (this machine's cores) or ray (a Ray cluster)",
+    "address": "backend=ray: auto or HOST:PORT of a running cluster (default: start a "
+               "private one on 127.0.0.1)",
+    "cell_cores": "cores per cell, one XLA device each (its seeds sharded over them)",
 }
+BACKENDS = ("local", "ray")
 
 LAST_FRACTION = 0.1
 """Final figures are each seed's mean over its last tenth of episodes."""
@@ -98,45 +112,66 @@ def is_done(path: Path) -> bool:
     return (path / "summary.json").exists()
 
 
-def run_cells(cells, opts: dict, passthrough: list[str], out: Path, log=print) -> dict:
-    """Runs the unfinished cells, `workers` at a time, each on its own core."""
-    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [0]
-    workers = max(1, min(opts["workers"], len(cores)))
+def cell_jobs(cells, opts: dict, passthrough: list[str], out: Path) -> list[tuple]:
+    """(name, run words, run directory, log path) of each unfinished cell, longest first
+    (the car's cells), so that the last round is not one long cell alone."""
     todo = [c for c in cells if not is_done(cell_dir(out, *c))]
-    # Longest first (the car's cells), so the last round is not one long cell alone.
     todo.sort(key=lambda c: (c[0] != "car_run", c[1].startswith("trpo")))
+    out = out.absolute()  # the cells may run elsewhere (another cwd, a Ray worker)
+    return [(f"{env}__{algo}", cell_args(env, algo, opts, passthrough)
+             + [f"out={cell_dir(out, env, algo)}"], cell_dir(out, env, algo),
+             out / f"{env}__{algo}.log") for env, algo in todo]
+
+
+def core_groups(cores: list[int], per_cell: int) -> list[str]:
+    """Disjoint taskset lists of `per_cell` cores each."""
+    return [",".join(map(str, cores[i:i + per_cell]))
+            for i in range(0, len(cores) - per_cell + 1, per_cell)]
+
+
+def run_cells(cells, opts: dict, passthrough: list[str], out: Path, log=print) -> dict:
+    """Runs the unfinished cells on the chosen backend; returns {cell: seconds}."""
+    jobs = cell_jobs(cells, opts, passthrough, out)
+    if opts["backend"] == "ray":
+        from experiments import ray_cells
+
+        return ray_cells.run_cells(jobs, opts, log)
+    return run_cells_locally(jobs, opts, log)
+
+
+def run_cells_locally(jobs: list[tuple], opts: dict, log=print) -> dict:
+    """Runs the cells `workers` at a time, each on `cell_cores` cores of its own."""
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [0]
+    free = core_groups(cores, opts["cell_cores"])[:max(1, opts["workers"])]
     timings = {}
-    running: dict[int, tuple] = {}
-    free = list(cores[:workers])
-    while todo or running:
-        while todo and free:
-            env, algo = todo.pop(0)
-            core = free.pop(0)
-            path = cell_dir(out, env, algo)
-            words = cell_args(env, algo, opts, passthrough) + [f"out={path}"]
+    running: dict[str, tuple] = {}
+    while jobs or running:
+        while jobs and free:
+            name, words, path, log_path = jobs.pop(0)
+            group = free.pop(0)
             if (path / "config.json").exists():
-                words.append("resume=true")
-            cmd = [sys.executable, "-m", "experiments.launch", f"cores={core}",
+                words = [*words, "resume=true"]
+            cmd = [sys.executable, "-m", "experiments.launch", f"cores={group}",
                    f"timeout={opts['cell_timeout']}", "retries=2",
                    "retry_append=resume=true", "--",
                    sys.executable, "-m", "experiments.run", *words]
             path.mkdir(parents=True, exist_ok=True)
-            logf = (out / f"{env}__{algo}.log").open("a")
-            log(f"[sweep] start {env} {algo} on core {core}: {' '.join(words)}")
+            logf = log_path.open("a")
+            log(f"[sweep] start {name.replace('__', ' ')} on core {group}: {' '.join(words)}")
             proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT)
-            running[core] = (proc, env, algo, time.time(), logf)
+            running[group] = (proc, name, path, log_path, time.time(), logf)
         time.sleep(2.0)
-        for core, (proc, env, algo, start, logf) in list(running.items()):
+        for group, (proc, name, path, log_path, start, logf) in list(running.items()):
             if proc.poll() is None:
                 continue
             logf.close()
-            del running[core]
-            free.append(core)
+            del running[group]
+            free.append(group)
             took = time.time() - start
-            timings[f"{env}__{algo}"] = round(took, 1)
-            state = "done" if is_done(cell_dir(out, env, algo)) else f"FAILED ({proc.returncode})"
-            log(f"[sweep] {state} {env} {algo} in {took / 60:.1f} min "
-                f"(log: {out}/{env}__{algo}.log)")
+            timings[name] = round(took, 1)
+            state = "done" if is_done(path) else f"FAILED ({proc.returncode})"
+            log(f"[sweep] {state} {name.replace('__', ' ')} in {took / 60:.1f} min "
+                f"(log: {log_path})")
     return timings
 
 
@@ -374,12 +409,29 @@ def parse(argv: list[str]) -> tuple[dict, list[str]]:
             if name not in valid:
                 raise SystemExit(f"error: unknown {key[:-1]} {name!r} in {key}=; "
                                  f"valid: {', '.join(valid)}")
-    for key in ("seeds", "workers", "cell_timeout"):
+    for key in ("seeds", "workers", "cell_timeout", "cell_cores"):
         if opts[key] < 1:
             raise SystemExit(f"error: {key} must be at least 1, got {opts[key]}")
+    if opts["backend"] not in BACKENDS:
+        raise SystemExit(f"error: unknown backend {opts['backend']!r}; valid: "
+                         f"{', '.join(BACKENDS)}")
+    if opts["backend"] == "local" and opts["address"]:
+        raise SystemExit(f"error: address={opts['address']} needs backend=ray "
+                         "(backend=local runs on this machine)")
+    if opts["backend"] == "ray":
+        from experiments import ray_cells
+
+        if not ray_cells.available():
+            raise SystemExit("error: backend=ray needs Ray, which is not installed "
+                             "(pip install -e '.[ray]'); valid backends without it: local")
+    elif hasattr(os, "sched_getaffinity") and opts["cell_cores"] > len(
+            os.sched_getaffinity(0)):
+        raise SystemExit(f"error: cell_cores={opts['cell_cores']} but this process may "
+                         f"use {len(os.sched_getaffinity(0))} cores")
     if not opts["budget"] > 0:
         raise SystemExit(f"error: budget must be positive, got {opts['budget']}")
-    reserved = {"env", "algo", "preset", "seeds", "seed", "out", "resume"}
+    reserved = {"env", "algo", "preset", "seeds", "seed", "out", "resume", "coordinator",
+                "num_processes", "process_id"}
     for word in rest:
         if word.partition("=")[0] in reserved:
             raise SystemExit(f"error: {word!r} is set per cell by the sweep; use the "

@@ -17,6 +17,11 @@ A run directory:
 Resuming restores the last checkpoint, drops metrics rows written after it, and runs the
 same chunks again, so a killed and resumed run ends with the same metrics as an
 uninterrupted one (wall_time_s aside).
+
+Over several processes (`jax.distributed`, see `experiments.run`), each process holds its
+devices' seeds; process 0 alone writes and reads the run directory: it gathers every
+seed's metrics and state to write them, and on resume restores the checkpoint and sends
+it to the others. The other hosts need no shared filesystem.
 """
 
 from __future__ import annotations
@@ -47,7 +52,7 @@ from shrl_jax.run_files import (
     truncate_metrics,
 )
 from shrl_jax.safety.shield import make_shield
-from shrl_jax.sharding import is_writer, seed_mesh, sharded_chunk
+from shrl_jax.sharding import broadcast, gather, is_writer, seed_mesh, sharded_chunk
 from shrl_jax.watchdog import Watchdog
 
 
@@ -94,12 +99,19 @@ class Run:
         self.mesh = seed_mesh(cfg.seeds)
         self.sharding = NamedSharding(self.mesh, P("seed"))
         self.dog = watchdog or Watchdog()
-        self.ckpt = ocp.CheckpointManager(
-            (self.out / "checkpoints").absolute(),
-            options=ocp.CheckpointManagerOptions(
-                max_to_keep=cfg.keep_checkpoints, enable_async_checkpointing=False
-            ),
-        )
+        self.ckpt = None
+        if is_writer():
+            # Process 0 saves alone, so orbax must not wait for the others at barriers.
+            self.ckpt = ocp.CheckpointManager(
+                (self.out / "checkpoints").absolute(),
+                options=ocp.CheckpointManagerOptions(
+                    max_to_keep=cfg.keep_checkpoints,
+                    enable_async_checkpointing=False,
+                    multiprocessing_options=ocp.options.MultiprocessingOptions(
+                        primary_host=0, active_processes={0}
+                    ),
+                ),
+            )
         self._chunk = sharded_chunk(self.trainer, self.mesh)
         self._init = jax.jit(jax.vmap(self.trainer.init), out_shardings=self.sharding)
 
@@ -108,42 +120,44 @@ class Run:
         shapes = jax.eval_shape(jax.vmap(self.trainer.init), keys)
         return shapes
 
+    def latest_step(self) -> int | None:
+        """The latest checkpoint's index (process 0's answer on every process)."""
+        step = self.ckpt.latest_step() if self.ckpt is not None else None
+        step = int(broadcast(np.int32(-1 if step is None else step)))
+        return None if step < 0 else step
+
     def _restore(self, keys):
         import orbax.checkpoint as ocp
 
-        step = self.ckpt.latest_step()
         template = self._abstract(keys)
         leaves, treedef = jax.tree.flatten(jax.eval_shape(_key_to_data, template))
-        target = {
-            f"leaf_{i}": jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=self.sharding)
-            for i, x in enumerate(leaves)
-            if x.size
+        stored = {f"leaf_{i}": np.zeros(x.shape, x.dtype) for i, x in enumerate(leaves)
+                  if x.size}
+        tree = {
+            "state": stored,
+            "t": np.zeros((), np.int32),
+            "train_s": np.zeros((), np.float32),
         }
-        replicated = NamedSharding(self.mesh, P())
-        scalar = lambda dt: jax.ShapeDtypeStruct((), dt, sharding=replicated)
-        restored = self.ckpt.restore(
-            step,
-            args=ocp.args.StandardRestore(
-                {
-                    "state": target,
-                    "t": scalar(jnp.int32),
-                    "train_s": scalar(jnp.float32),
-                }
-            ),
-        )
+        if self.ckpt is not None:
+            tree = self.ckpt.restore(
+                self.ckpt.latest_step(), args=ocp.args.StandardRestore(tree)
+            )
+        tree = broadcast(tree)
         # orbax cannot store zero-size arrays (e.g. MJX's empty actuator fields): rebuilt.
         filled = [
-            restored["state"][f"leaf_{i}"]
-            if x.size
-            else jax.device_put(jnp.zeros(x.shape, x.dtype), self.sharding)
+            self._place(tree["state"][f"leaf_{i}"] if x.size else np.zeros(x.shape, x.dtype))
             for i, x in enumerate(leaves)
         ]
         state = _data_to_key(jax.tree.unflatten(treedef, filled), template)
-        return state, int(restored["t"]), float(restored["train_s"])
+        return state, int(tree["t"]), float(tree["train_s"])
+
+    def _place(self, x: np.ndarray) -> jax.Array:
+        """A host array of every seed, split over the seed mesh (each process its part)."""
+        return jax.make_array_from_callback(x.shape, self.sharding, lambda index: x[index])
 
     def load_latest(self):
         """(states of every seed, trainer steps done) from the latest checkpoint."""
-        if self.ckpt.latest_step() is None:
+        if self.latest_step() is None:
             raise ValueError(f"no checkpoint in {self.out / 'checkpoints'}")
         state, t, _ = self._restore(seed_keys(self.cfg))
         return state, t
@@ -151,11 +165,16 @@ class Run:
     def _save(self, index: int, state, t: int, train_s: float) -> None:
         import orbax.checkpoint as ocp
 
-        leaves = jax.tree.leaves(_key_to_data(state))
+        leaves = [x for x in jax.tree.leaves(_key_to_data(state)) if x.size]
+        host = gather(leaves)  # every process takes part; process 0 writes
+        if self.ckpt is None:
+            return
+        full = jax.tree.leaves(_key_to_data(state))
+        names = [f"leaf_{i}" for i, x in enumerate(full) if x.size]
         tree = {
-            "state": {f"leaf_{i}": x for i, x in enumerate(leaves) if x.size},
-            "t": jnp.asarray(t, jnp.int32),
-            "train_s": jnp.asarray(train_s, jnp.float32),
+            "state": dict(zip(names, host)),
+            "t": np.asarray(t, np.int32),
+            "train_s": np.asarray(train_s, np.float32),
         }
         self.ckpt.save(index, args=ocp.args.StandardSave(tree))
         self.ckpt.wait_until_finished()
@@ -167,17 +186,18 @@ class Run:
         metrics_path = self.out / "metrics.csv"
         diag_path = self.out / "train_metrics.csv"
         n_chunk = cfg.chunk_iterations
-        if resume and self.ckpt.latest_step() is not None:
+        latest = self.latest_step() if resume else None
+        if latest is not None:
             state, t, train_s = self._restore(keys)
             if is_writer():
                 truncate_metrics(metrics_path, t * cfg.num_envs)
                 truncate_metrics(diag_path, t * cfg.num_envs)
             self.log(
-                f"resumed from checkpoint {self.ckpt.latest_step()} at "
+                f"resumed from checkpoint {latest} at "
                 f"{t * cfg.num_envs:,} env steps per seed"
             )
         else:
-            state = self._init(keys)
+            state = self._init(self._replicated(keys))
             t, train_s = 0, 0.0
             if is_writer():
                 atomic_write(metrics_path, ",".join(CSV_COLUMNS) + "\n")
@@ -192,7 +212,7 @@ class Run:
         with self.dog.guard(
             f"compile {cfg.algo} {cfg.env}", deadline_s=self.dog.first_deadline_s
         ):
-            compiled = self._chunk.lower(state, jnp.int32(t)).compile()
+            compiled = self._chunk.lower(state, self._replicated(jnp.int32(t))).compile()
         compile_s = time.perf_counter() - t_compile
         self.log(
             f"compiled the {n_chunk}-step chunk for {cfg.seeds} seed(s) on "
@@ -206,10 +226,10 @@ class Run:
             with self.dog.guard(
                 f"chunk {index + 1}/{cfg.num_chunks} of {cfg.algo} {cfg.env}"
             ):
-                state, metrics = compiled(state, jnp.int32(t))
+                state, metrics = compiled(state, self._replicated(jnp.int32(t)))
                 metrics = jax.block_until_ready(metrics)
             chunk_s = time.perf_counter() - start
-            metrics = self._gather(metrics)
+            metrics = gather(metrics)
             done_steps = min(n_chunk, cfg.iterations - t)
             rows = episode_rows(metrics, cfg, t, train_s, chunk_s)
             keys = diagnostic_keys(metrics)
@@ -232,17 +252,23 @@ class Run:
             recent = (recent + rows)[-max(1, cfg.seeds * cfg.num_envs * 2) :]
             self._progress(metrics, t, chunk_s, done_steps, recent)
 
-        self.ckpt.close()
+        if self.ckpt is not None:
+            self.ckpt.close()
         if tb is not None:
             tb.close()
         return self._finish(compile_s, train_s)
 
-    def _gather(self, metrics):
-        if jax.process_count() > 1:
-            from jax.experimental import multihost_utils
-
-            return multihost_utils.process_allgather(metrics, tiled=True)
-        return jax.device_get(metrics)
+    def _replicated(self, tree):
+        """`tree` (the same on every process) as arrays that every device holds: a jit
+        over several processes takes global arrays only."""
+        whole = NamedSharding(self.mesh, P())
+        data = jax.tree.map(
+            lambda a: jax.make_array_from_callback(
+                a.shape, whole, lambda index: np.asarray(a)[index]
+            ),
+            _key_to_data(tree),
+        )
+        return _data_to_key(data, tree)
 
     def _progress(self, metrics, t, chunk_s, done_steps, recent):
         cfg = self.cfg

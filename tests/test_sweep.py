@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import csv
 import json
+import os
+import re
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -24,22 +29,33 @@ TINY = [
 ]
 
 
-def _sweep(args, timeout=600):
-    env = dict(__import__("os").environ)
+def _env() -> dict:
+    env = dict(os.environ)
     env.setdefault(
         "JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".jax_cache")
     )
+    return env
+
+
+def _sweep(args, timeout=600):
     return subprocess.run(
         [sys.executable, "-m", "experiments.sweep", *args],
-        capture_output=True, text=True, timeout=timeout, env=env, check=False,
+        capture_output=True, text=True, timeout=timeout, env=_env(), check=False,
     )
 
 
-@pytest.mark.timeout(900)
-def test_tiny_sweep_runs_every_cell_and_resumes(tmp_path):
-    out = tmp_path / "sw"
+@pytest.fixture(scope="module")
+def local_sweep(tmp_path_factory):
+    """The tiny sweep on the local backend, one cell at a time."""
+    out = tmp_path_factory.mktemp("local") / "sw"
     res = _sweep([*TINY, f"out={out}", "workers=1"])
     assert res.returncode == 0, res.stdout + res.stderr
+    return out
+
+
+@pytest.mark.timeout(900)
+def test_tiny_sweep_runs_every_cell_and_resumes(local_sweep):
+    out = local_sweep
     for env in ("probe_bandit", "probe_constant"):
         summary = json.loads((out / f"{env}__td3" / "summary.json").read_text())
         assert summary["seeds"] == [0, 1] and summary["env_steps_per_seed"] == 400
@@ -72,6 +88,11 @@ def test_bad_input_is_one_line():
         (["algos=td3", "seeds=0"], "seeds"),
         (["algos=td3", "env=ball_run"], "set per cell"),
         (["algos=td3", "td3.nope=1"], "td3.nope"),
+        (["algos=td3", "backend=slurm"], "valid: local, ray"),
+        (["algos=td3", "address=auto"], "needs backend=ray"),
+        (["algos=td3", "cell_cores=0"], "cell_cores"),
+        (["algos=td3", "cell_cores=4096"], "cell_cores=4096"),
+        (["algos=td3", "coordinator=localhost:1234"], "set per cell"),
     ):
         with pytest.raises(SystemExit) as e:
             sweep.parse(args)
@@ -93,3 +114,137 @@ def test_verdicts_follow_the_numbers():
     assert "-> holds" in text.split("**2.")[0]
     assert "safe-TRPO 1500 vs TRPO 2000 (75%) -> does not hold" in text
     assert "TRPO outperforms both; the safety layer degrades HIRO -> does not hold" in text
+
+
+def test_cells_get_disjoint_core_groups():
+    assert sweep.core_groups([0, 1, 2, 3, 4], 2) == ["0,1", "2,3"]
+    assert sweep.core_groups([0, 1], 1) == ["0", "1"]
+    assert sweep.core_groups([0], 2) == []
+
+
+def test_backend_ray_without_ray_is_one_line(monkeypatch):
+    from experiments import ray_cells
+
+    monkeypatch.setattr(ray_cells, "available", lambda: False)
+    with pytest.raises(SystemExit) as e:
+        sweep.parse(["algos=td3", "backend=ray"])
+    assert "needs Ray" in str(e.value) and "'.[ray]'" in str(e.value)
+    assert "\n" not in str(e.value)
+
+
+# ------------------------------------------------------------------ backend=ray
+# A real Ray cluster: the sweep starts a private one on this machine (2 CPUs, 127.0.0.1,
+# dashboard off), as `backend=ray` does without address=.
+
+
+def _rows(path: Path) -> list[dict]:
+    with (path / "metrics.csv").open() as f:
+        return [{k: v for k, v in r.items() if k != "wall_time_s"} for r in csv.DictReader(f)]
+
+
+def _table(path: Path) -> list[list[str]]:
+    """RESULTS.md's rows without the compile + train column (timings differ)."""
+    rows = [line.split("|") for line in (path / "RESULTS.md").read_text().splitlines()
+            if line.startswith("| ")]
+    return [r[:5] + r[6:] for r in rows]
+
+
+def _descendants(root: int) -> set[int]:
+    parents = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        parents[int(stat.parent.name)] = int(fields[1])
+    found, grew = {root}, True
+    while grew:
+        new = {p for p, pp in parents.items() if pp in found} - found
+        found |= new
+        grew = bool(new)
+    return found
+
+
+def _non_loopback_listeners(root: int) -> list[str]:
+    """The listening TCP sockets of `root`'s process tree not bound to the loopback."""
+    ours = _descendants(root)
+    out = subprocess.run(["ss", "-ltnpH"], capture_output=True, text=True, timeout=30).stdout
+    bad = []
+    for line in out.splitlines():
+        pids = {int(p) for p in re.findall(r"pid=(\d+)", line)}
+        host = line.split()[3].rpartition(":")[0]
+        if pids & ours and host not in ("127.0.0.1", "[::ffff:127.0.0.1]", "[::1]"):
+            bad.append(line)
+    return bad
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_ray_sweep_reproduces_the_local_backend(local_sweep, tmp_path):
+    pytest.importorskip("ray")
+    out = tmp_path / "ray"
+    res = _sweep([*TINY, f"out={out}", "backend=ray"])
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "a local cluster on 127.0.0.1, 2 CPUs" in res.stdout
+    assert res.stdout.count("to Ray") == 2
+    for cell in ("probe_bandit__td3", "probe_constant__td3"):
+        assert _rows(out / cell) == _rows(local_sweep / cell)
+        assert "ray worker pid" in (out / f"{cell}.log").read_text()
+    assert _table(out) == _table(local_sweep)
+    assert set(json.loads((out / "sweep.json").read_text())["cells_s"]) == {
+        "probe_bandit__td3", "probe_constant__td3"}
+
+
+KILLED = [
+    "algos=td3",
+    "envs=probe_bandit",
+    "seeds=2",
+    "steps=24000",
+    "num_envs=2",
+    "chunk_steps=400",
+    "td3.hidden=8",
+    "td3.batch_size=8",
+    "td3.warmup_steps=40",
+]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_ray_retries_a_cell_whose_worker_was_killed(tmp_path):
+    pytest.importorskip("ray")
+    ref = tmp_path / "local"
+    res = _sweep([*KILLED, f"out={ref}", "workers=1"])
+    assert res.returncode == 0, res.stdout + res.stderr
+    out = tmp_path / "ray"
+    log = out / "probe_bandit__td3.log"
+    proc = subprocess.Popen([sys.executable, "-m", "experiments.sweep", *KILLED,
+                             f"out={out}", "backend=ray"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=_env())
+    try:
+        deadline = time.time() + 600
+        text = ""
+        # Two chunks done and checkpointed, the cell still running: kill its worker.
+        while text.count("env steps/s") < 2 and proc.poll() is None:
+            assert time.time() < deadline, "the cell never got going"
+            time.sleep(0.2)
+            text = log.read_text() if log.exists() else ""
+        assert proc.poll() is None, proc.stdout.read()
+        assert _non_loopback_listeners(proc.pid) == []
+        worker = int(re.search(r"ray worker pid (\d+)", text).group(1))
+        os.kill(worker, signal.SIGKILL)
+        stdout, _ = proc.communicate(timeout=600)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stdout
+    text = log.read_text()
+    pids = [int(p) for p in re.findall(r"ray worker pid (\d+)", text)]
+    assert len(pids) == 2 and pids[0] == worker != pids[1]  # Ray's retry, a new worker
+    assert "resumed from checkpoint" in text
+    assert "summary.json" in text
+    assert _rows(out / "probe_bandit__td3") == _rows(ref / "probe_bandit__td3")
+    a, b = (json.loads((d / "probe_bandit__td3" / "summary.json").read_text())
+            for d in (out, ref))
+    assert {k: v for k, v in a.items() if k.startswith("final_")} == {
+        k: v for k, v in b.items() if k.startswith("final_")}
