@@ -5,10 +5,11 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 REF_STAMP := $(VENV)/.installed-reference
 PEERS_STAMP := $(VENV)/.installed-peers
+RAY_STAMP := $(VENV)/.installed-ray
 # Compiled XLA programs are cached across runs and test sessions (see README, "Speed").
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.jax_cache
 
-.PHONY: setup run test test-slow bench peers reference record-reference clean
+.PHONY: setup ray run test test-slow bench peers reference record-reference clean
 
 setup: $(STAMP)
 
@@ -28,8 +29,16 @@ run: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
-test-slow: $(STAMP)
+# The slow checks include the sweep on a local Ray cluster, so they install the ray extra.
+test-slow: $(RAY_STAMP)
 	$(PY) -m pytest -q -m slow
+
+# Ray 2.60.0 for `experiments.sweep backend=ray` (optional; backend=local needs none).
+ray: $(RAY_STAMP)
+
+$(RAY_STAMP): $(STAMP)
+	$(PY) -m pip install -q -e '.[test,gym,ray]'
+	touch $(RAY_STAMP)
 
 # The real pybullet benchmark, only for recording reference data and measuring peers.
 reference: $(REF_STAMP)

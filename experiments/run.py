@@ -204,26 +204,30 @@ def main(argv: list[str]) -> int:
     start_distributed(dist)
     from shrl_jax.sharding import broadcast_text, check_seeds, is_writer
 
-    try:
-        check_seeds(cfg.seeds)
-    except ValueError as e:
-        raise SystemExit(f"error: {e}") from None
     # Process 0 prepares the directory; every process then runs its config, or ends
     # with its error.
     outcome = {"error": "", "config": None, "complete": ""}
     if is_writer():
         try:
+            if not cfg.resume:  # before the directory is made (a resumed run: below)
+                check_seeds(cfg.seeds)
             cfg, out = prepare_dir(cfg, given)
             outcome["config"] = configs.to_dict(cfg)
             if cfg.resume and (out / "summary.json").exists():
                 outcome["complete"] = (out / "summary.json").read_text().strip()
         except SystemExit as e:
             outcome["error"] = str(e)
+        except ValueError as e:
+            outcome["error"] = f"error: {e}"
     outcome = json.loads(broadcast_text(json.dumps(outcome)))
     if outcome["error"]:
         raise SystemExit(outcome["error"])
     cfg = configs.from_dict(RunConfig, outcome["config"])
     out = Path(cfg.out)
+    try:  # on the config every process now shares, so all of them stop alike
+        check_seeds(cfg.seeds)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
     if outcome["complete"]:
         _print(f"{out} is already complete:")
         _print(outcome["complete"])
