@@ -42,6 +42,8 @@ def connect(address: str, num_cpus: int, log=print):
     the dashboard off when `address` is empty, else the cluster at `address`."""
     if not address:
         os.environ[LOOPBACK_ONLY_VAR] = "0"  # read when ray is imported, below
+    elif address != "auto":
+        check_reachable(address)
     import ray
 
     try:
@@ -57,6 +59,25 @@ def connect(address: str, num_cpus: int, log=print):
     log(f"[sweep] ray {ray.__version__}: {where}, "
         f"{int(ray.cluster_resources().get('CPU', 0))} CPUs")
     return ray
+
+
+def parse_address(address: str) -> tuple[str, int]:
+    """(host, port) of a HOST:PORT address; a one-line error for anything else."""
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        raise SystemExit(f"error: address must be auto or HOST:PORT, got {address!r}")
+    return host.strip("[]"), int(port)
+
+
+def check_reachable(address: str, timeout_s: float = 10.0) -> None:
+    """A one-line error when nothing listens at HOST:PORT (ray.init would retry for
+    minutes before it gave up)."""
+    host, port = parse_address(address)
+    try:
+        socket.create_connection((host, port), timeout=timeout_s).close()
+    except OSError as e:
+        raise SystemExit(f"error: no Ray head answers at address={address} ({e.strerror or e}); "
+                         "start one with `ray start --head` or give its HOST:PORT") from None
 
 
 def run_cell(words: list[str], path: str, log_path: str, cores: int, timeout: float,

@@ -424,6 +424,8 @@ def parse(argv: list[str]) -> tuple[dict, list[str]]:
         if not ray_cells.available():
             raise SystemExit("error: backend=ray needs Ray, which is not installed "
                              "(pip install -e '.[ray]'); valid backends without it: local")
+        if opts["address"] not in ("", "auto"):
+            ray_cells.parse_address(opts["address"])
     elif hasattr(os, "sched_getaffinity") and opts["cell_cores"] > len(
             os.sched_getaffinity(0)):
         raise SystemExit(f"error: cell_cores={opts['cell_cores']} but this process may "

@@ -165,14 +165,16 @@ class Run:
     def _save(self, index: int, state, t: int, train_s: float) -> None:
         import orbax.checkpoint as ocp
 
-        leaves = [x for x in jax.tree.leaves(_key_to_data(state)) if x.size]
-        host = gather(leaves)  # every process takes part; process 0 writes
+        kept = {
+            f"leaf_{i}": x
+            for i, x in enumerate(jax.tree.leaves(_key_to_data(state)))
+            if x.size
+        }
+        host = gather(kept)  # every process takes part; process 0 writes
         if self.ckpt is None:
             return
-        full = jax.tree.leaves(_key_to_data(state))
-        names = [f"leaf_{i}" for i, x in enumerate(full) if x.size]
         tree = {
-            "state": dict(zip(names, host)),
+            "state": host,
             "t": np.asarray(t, np.int32),
             "train_s": np.asarray(train_s, np.float32),
         }

@@ -246,6 +246,12 @@ def test_resume_must_not_change_the_config(reference, capsys):
         (["env=probe_bandit", "seed=12345", "resume=true"], "no unfinished run"),
         (["out=/nonexistent/run", "resume=true"], "nothing to resume"),
         (["preset=bsg"], "unknown preset 'bsg'; valid: bsg14"),
+        (["coordinator=nohost"], "coordinator must be HOST:PORT or auto, got 'nohost'"),
+        (["num_processes=2"], "num_processes=2 process_id=0 need coordinator=HOST:PORT"),
+        (
+            ["coordinator=127.0.0.1:1", "num_processes=2", "process_id=2"],
+            "process_id must be in 0..1 for num_processes=2, got 2",
+        ),
     ],
 )
 def test_bad_input(argv, message):
@@ -268,6 +274,7 @@ def test_help_prints_the_resolved_config(capsys):
     assert "seeds=4  # Number of seeds" in out
     assert "td3.hidden=32,32  # Hidden layer widths" in out
     assert "td3.tau=0.005  # Polyak rate" in out
+    assert "coordinator=  # HOST:PORT of process 0" in out
 
 
 def test_resume_without_out_picks_the_latest_unfinished_default_run(

@@ -7,6 +7,7 @@ import json
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -131,6 +132,19 @@ def test_backend_ray_without_ray_is_one_line(monkeypatch):
     assert "needs Ray" in str(e.value) and "'.[ray]'" in str(e.value)
     assert "\n" not in str(e.value)
 
+
+def test_a_ray_address_that_is_bad_or_silent_is_one_line(tmp_path):
+    pytest.importorskip("ray")
+    with pytest.raises(SystemExit, match="address must be auto or HOST:PORT, got 'nohost'"):
+        sweep.parse(["algos=td3", "backend=ray", "address=nohost"])
+    with socket.socket() as s:  # a port that nothing listens on once closed
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with pytest.raises(SystemExit) as e:
+        sweep.main(["algos=td3", "envs=probe_bandit", "backend=ray",
+                    f"address=127.0.0.1:{port}", f"out={tmp_path}"])
+    assert f"no Ray head answers at address=127.0.0.1:{port}" in str(e.value)
+    assert "\n" not in str(e.value)
 
 # ------------------------------------------------------------------ backend=ray
 # A real Ray cluster: the sweep starts a private one on this machine (2 CPUs, 127.0.0.1,
