@@ -79,8 +79,11 @@ class SafetyEnv(Env):
         self.n_substeps = n_sub
         self.mj_model = mujoco.MjModel.from_xml_path(str(XML_DIR / f"{name}.xml"))
         self.mj_model.opt.timestep = config.dt / n_sub
-        self.mjx_model = mjx.put_model(self.mj_model)
-        self._data0 = mjx.make_data(self.mjx_model)
+        # MJX's default is jax.devices()[0]; in a run over several processes that one
+        # belongs to process 0, and the others cannot hold arrays on it.
+        device = jax.local_devices()[0]
+        self.mjx_model = mjx.put_model(self.mj_model, device=device)
+        self._data0 = mjx.make_data(self.mjx_model, device=device)
         self._body_id = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, "agent")
         self._qpos0 = jnp.asarray(self.mj_model.qpos0)
 

@@ -25,6 +25,7 @@ the run directory; the others take their config from it and write nothing.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import sys
 import time
@@ -102,6 +103,9 @@ def start_distributed(dist: dict) -> None:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise SystemExit(f"error: jax.distributed.initialize failed "
                          f"(coordinator={dist['coordinator']}): {first}") from None
+    # Arrays made without a device (MJX's model data, the cost models) go to
+    # jax.devices()[0], which is process 0's: each process must use one of its own.
+    jax.config.update("jax_default_device", jax.local_devices()[0])
 
 
 def parse(argv: list[str]) -> tuple[RunConfig, set[str], bool]:
@@ -192,6 +196,24 @@ def prepare_dir(cfg: RunConfig, given: set[str]) -> tuple[RunConfig, Path]:
 
 def main(argv: list[str]) -> int:
     dist, argv = parse_distributed(argv)
+    if not dist["coordinator"]:
+        return _main(dist, argv)
+    try:
+        return _main(dist, argv)
+    except Exception:
+        # A process that fails in a run over several must end at once: exiting normally
+        # waits at jax.distributed's shutdown barrier while the others wait for it in
+        # their next collective, and all stall for its 5-minute timeout. Killed, it
+        # breaks their collectives and they fail too.
+        import traceback
+
+        traceback.print_exc()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(1)
+
+
+def _main(dist: dict, argv: list[str]) -> int:
     cfg, given, want_help = parse(argv)
     try:
         validate(cfg)

@@ -131,3 +131,16 @@ def test_seeds_that_do_not_split_over_the_processes_are_one_line(tmp_path):
         assert "error: seeds (3) must be a multiple of the 2 devices of the 2 processes" \
             in text
     assert not (tmp_path / "run").exists()
+
+
+def test_two_processes_on_a_real_task(tmp_path):
+    """ball_run: MJX builds its model and data on a device of each process's own."""
+    out = tmp_path / "run"
+    args = ["env=ball_run", "seeds=2", "steps=1000", "chunk_steps=500", "td3.hidden=16,16",
+            "td3.batch_size=32", "td3.warmup_steps=100", f"out={out}"]
+    p0, p1, _ = _pair(args, args, tmp_path)
+    out0, _ = p0.communicate(timeout=600)
+    out1, _ = p1.communicate(timeout=600)
+    assert p0.returncode == 0 and p1.returncode == 0, out0[-3000:] + out1[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["devices"] == 2 and summary["episodes"] == 2 * (1000 // 250)
