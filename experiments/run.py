@@ -103,9 +103,6 @@ def start_distributed(dist: dict) -> None:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise SystemExit(f"error: jax.distributed.initialize failed "
                          f"(coordinator={dist['coordinator']}): {first}") from None
-    # Arrays made without a device (MJX's model data, the cost models) go to
-    # jax.devices()[0], which is process 0's: each process must use one of its own.
-    jax.config.update("jax_default_device", jax.local_devices()[0])
 
 
 def parse(argv: list[str]) -> tuple[RunConfig, set[str], bool]:

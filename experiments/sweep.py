@@ -141,6 +141,8 @@ def run_cells(cells, opts: dict, passthrough: list[str], out: Path, log=print) -
 
 def run_cells_locally(jobs: list[tuple], opts: dict, log=print) -> dict:
     """Runs the cells `workers` at a time, each on `cell_cores` cores of its own."""
+    from experiments.ray_cells import CELL_RETRIES  # shared with Ray; imports no Ray
+
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [0]
     free = core_groups(cores, opts["cell_cores"])[:max(1, opts["workers"])]
     timings = {}
@@ -152,7 +154,7 @@ def run_cells_locally(jobs: list[tuple], opts: dict, log=print) -> dict:
             if (path / "config.json").exists():
                 words = [*words, "resume=true"]
             cmd = [sys.executable, "-m", "experiments.launch", f"cores={group}",
-                   f"timeout={opts['cell_timeout']}", "retries=2",
+                   f"timeout={opts['cell_timeout']}", f"retries={CELL_RETRIES}",
                    "retry_append=resume=true", "--",
                    sys.executable, "-m", "experiments.run", *words]
             path.mkdir(parents=True, exist_ok=True)
