@@ -1,8 +1,11 @@
 """The hang watchdog, the supervising launcher and the shared key=value parser."""
 
+import os
+import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -100,3 +103,35 @@ def test_launcher_restarts_a_hung_command_with_resume(tmp_path):
     )
     assert out.returncode == 0, out.stderr
     assert marker.read_text().splitlines() == ["out=x", "out=x resume=true"]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc").exists(), reason="Linux only (PR_SET_PDEATHSIG)")
+def test_a_supervised_command_dies_with_its_supervisor():
+    """A supervisor killed outright (a lost Ray worker) must not leave its run behind."""
+    child = "import os, time; print(os.getpid(), flush=True); time.sleep(120)"
+    code = ("import sys\nfrom experiments.launch import supervise\n"
+            f"sys.exit(supervise([sys.executable, '-c', {child!r}]))\n")
+    sup = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    pid = None
+    try:
+        pid = int(sup.stdout.readline())
+        assert _alive(pid)
+        os.kill(sup.pid, signal.SIGKILL)
+        sup.wait(timeout=30)
+        deadline = time.time() + 20
+        while _alive(pid) and time.time() < deadline:
+            time.sleep(0.1)
+        assert not _alive(pid)
+    finally:
+        if sup.poll() is None:
+            sup.kill()
+        if pid is not None and _alive(pid):  # the failure above: leave nothing behind
+            os.kill(pid, signal.SIGKILL)
