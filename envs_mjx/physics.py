@@ -48,8 +48,11 @@ class MjxPhysics:
     def __init__(self, mj_model: mujoco.MjModel, agent, n_substeps: int):
         self.agent = agent
         self.n_substeps = n_substeps
-        self.model = mjx.put_model(mj_model)
-        self._data0 = mjx.make_data(self.model)
+        # MJX's default is jax.devices()[0]; in a run over several processes that one
+        # belongs to process 0, and the others cannot hold arrays on it.
+        device = jax.local_devices()[0]
+        self.model = mjx.put_model(mj_model, device=device)
+        self._data0 = mjx.make_data(self.model, device=device)
         self._body_id = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, "agent")
 
     def init(self, qpos: jax.Array, model=None):
