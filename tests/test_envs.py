@@ -203,7 +203,10 @@ def _parity_cases():
             if f.stem in KNOWN_MISSES:
                 marks = pytest.mark.xfail(reason=KNOWN_MISSES[f.stem], strict=True)
             for backend in BACKENDS:
-                yield pytest.param(task, f, backend, id=f"{f.stem}-{backend}", marks=marks)
+                # MJX's replays compile for a minute; test_backends_agree covers MJX by default.
+                slow = (pytest.mark.slow,) if backend == "mjx" else ()
+                yield pytest.param(task, f, backend, id=f"{f.stem}-{backend}",
+                                   marks=(*slow, *((marks,) if marks else ())))
 
 
 @pytest.mark.parametrize("task,path,backend", list(_parity_cases()))
@@ -281,7 +284,9 @@ def test_no_key_reuse_under_an_outer_vmap():
             jax.jit(reuses).lower(jax.random.key(0))
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize(
+    "backend", [pytest.param("mjx", marks=pytest.mark.slow), "mujoco"]
+)
 def test_restarts_under_an_outer_vmap_equal_single_runs(backend):
     """Seeds vmapped over the batched env (as the trainer runs them) turn the restart's
     cond into a select, where the MuJoCo C backend steps only the finished envs' resets:
