@@ -138,7 +138,6 @@ class MujocoPhysics:
     def __init__(self, mj_model: mujoco.MjModel, agent, n_substeps: int):
         self.agent = agent
         self.n_substeps = n_substeps
-        self.mj_model = mj_model
         self._body_id = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, "agent")
         self._pool = _BatchPool(mj_model)
         f32 = jnp.float32
@@ -173,13 +172,12 @@ class MujocoPhysics:
         ids = np.flatnonzero(np.broadcast_to(np.asarray(active), lead))
         if ids.size == 0:
             return jax.tree.map(lambda x: np.asarray(x, np.float32), state)
-        flat = {name: np.asarray(getattr(state, name)).reshape(nsim, -1) for name in _CARRIED}
         action = np.asarray(action, np.float64).reshape(nsim, -1)
         every = ids.size == nsim
         batch, views = self._pool.acquire(nsim)
         try:
             for name in _CARRIED:
-                views[name][:] = flat[name].reshape(views[name].shape)
+                views[name][:] = np.asarray(getattr(state, name)).reshape(views[name].shape)
             views["time"][:] = np.asarray(state.time).reshape(nsim)
             views["ctrl"][:] = self.agent.controls(action, np)
             warnings = batch.warning[:, mujoco.mjtWarning.mjWARN_BADQACC, 1].copy()

@@ -65,7 +65,6 @@ class FreshAutoResetWrapper(Wrapper):
         # physics on the other steps (under an outer vmap this cond becomes a select).
         return jax.lax.cond(jnp.any(state.done > 0), restart, lambda s: s, state)
 
-
     def _fresh_starts(self, keys: jax.Array, done: jax.Array) -> State:
         """Fresh starts for the batch, their physics run only for the finished envs where
         the task can (`SafetyEnv.reset_where`); the others are discarded by the caller."""
