@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (set PYTHON=/path/to/python3.11)"; exit 1; }
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[test,gym]'
+	$(PY) -m pip install -q -e '.[test,gym,video]'
 	touch $(STAMP)
 
 # The main job: a short safe-HIRO demonstration on ball_run (the paper's method; the first

@@ -7,7 +7,8 @@ shield for safe_* algorithms) on fresh starts, with an optional video.
 Writes `eval.json` in the run directory (return, 0/1 cost, continuous cost and shield
 interventions per episode, their means), links it from `summary.json`, and with
 video=true renders the first episode headless with MuJoCo's renderer (EGL, else
-OSMesa) to `eval_episode0.gif`, the task's safety lines in view.
+OSMesa) to `eval_episode0.mp4` (H.264 through PyAV, the `video` extra) or, with
+video_format=gif, `eval_episode0.gif` (Pillow), the task's safety lines in view.
 """
 
 from __future__ import annotations
@@ -27,16 +28,20 @@ import numpy as np  # noqa: E402
 from experiments.cli import parse_overrides  # noqa: E402
 
 DEFAULTS = {"out": "", "episodes": 10, "seed": -1, "eval_seed": 12345, "video": False,
-            "width": 480, "height": 360}
+            "video_format": "mp4", "width": 480, "height": 360}
 DOCS = {
     "out": "the run directory (holds config.json and checkpoints/)",
     "episodes": "episodes from fresh starts",
     "seed": "which of the run's trained seeds acts (-1: its first)",
     "eval_seed": "seed of the evaluation's starts",
-    "video": "render the first episode to eval_episode0.gif",
+    "video": "render the first episode to eval_episode0.<video_format>",
+    "video_format": "mp4 (H.264, needs PyAV: the video extra) or gif (Pillow)",
     "width": "video width in pixels",
     "height": "video height in pixels",
 }
+VIDEO_FORMATS = ("mp4", "gif")
+VIDEO_INSTALL = "pip install 'av==18.1.1' (or make setup)"
+"""What installs the MP4 writer (the `video` extra's pin)."""
 FRAME_RATE = 30
 """The video's frames per second at most (steps are skipped above it)."""
 
@@ -72,6 +77,43 @@ def render_frames(env, qpos: np.ndarray, width: int, height: int) -> list[np.nda
     return frames
 
 
+def check_video_writer(video_format: str, width: int, height: int) -> None:
+    """Raises ValueError (one line) when `video_format` cannot be written here, before
+    any evaluation runs."""
+    if video_format not in VIDEO_FORMATS:
+        raise ValueError(f"unknown video_format {video_format!r}; valid: "
+                         f"{', '.join(VIDEO_FORMATS)}")
+    if video_format == "mp4":
+        try:
+            import av  # noqa: F401
+        except ImportError:
+            raise ValueError(f"video_format=mp4 needs PyAV, not installed: "
+                             f"{VIDEO_INSTALL}; or video_format=gif") from None
+        if width % 2 or height % 2:  # H.264's 4:2:0 chroma halves both sides
+            raise ValueError(f"video_format=mp4 needs an even width and height, got "
+                             f"{width}x{height}")
+
+
+def write_mp4(frames: list[np.ndarray], path: Path, fps: float) -> str:
+    """Writes RGB frames to an MP4 with PyAV's bundled FFmpeg: H.264 (libx264) where
+    that build has it, else MPEG-4 part 2. Returns the codec's name."""
+    from fractions import Fraction
+
+    import av
+
+    codec = "libx264" if "libx264" in av.codecs_available else "mpeg4"
+    height, width = frames[0].shape[:2]
+    with av.open(str(path), mode="w") as container:
+        stream = container.add_stream(codec, rate=Fraction(fps).limit_denominator(1000))
+        stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
+        for frame in frames:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():  # flush the encoder's delayed frames
+            container.mux(packet)
+    return codec
+
+
 def write_gif(frames: list[np.ndarray], path: Path, fps: float) -> None:
     from PIL import Image
 
@@ -86,7 +128,7 @@ def _fail(msg: str) -> int:
 
 
 def evaluate_run(out: Path, episodes: int, seed: int, eval_seed: int, video: bool,
-                 width: int, height: int, log=print) -> dict:
+                 width: int, height: int, log=print, video_format: str = "mp4") -> dict:
     """Evaluates the run in `out` and writes eval.json (see the module doc)."""
     import jax
 
@@ -95,6 +137,8 @@ def evaluate_run(out: Path, episodes: int, seed: int, eval_seed: int, video: boo
     from shrl_jax.run_files import atomic_write, read_config
     from shrl_jax.runner import Run
 
+    if video:
+        check_video_writer(video_format, width, height)
     cfg = read_config(out)
     seeds = list(range(cfg.seed, cfg.seed + cfg.seeds))
     seed = seeds[0] if seed < 0 else seed
@@ -130,10 +174,15 @@ def evaluate_run(out: Path, episodes: int, seed: int, eval_seed: int, video: boo
         dt = float(run.env.dt)
         every = max(1, round(1.0 / (dt * FRAME_RATE)))
         frames = render_frames(run.env, result["qpos"][0][::every], width, height)
-        path = out / "eval_episode0.gif"
-        write_gif(frames, path, fps=1.0 / (dt * every))
+        path = out / f"eval_episode0.{video_format}"
+        if video_format == "mp4":
+            codec = write_mp4(frames, path, fps=1.0 / (dt * every))
+        else:
+            write_gif(frames, path, fps=1.0 / (dt * every))
+            codec = "gif"
         report["video"] = path.name
-        log(f"video: {path} ({len(frames)} frames)")
+        report["video_frames"] = len(frames)
+        log(f"video: {path} ({len(frames)} frames, {codec})")
     atomic_write(out / "eval.json", json.dumps(report, indent=2) + "\n")
     summary_path = out / "summary.json"
     if summary_path.exists():
@@ -153,9 +202,13 @@ def main(argv: list[str]) -> int:
     for key in ("episodes", "width", "height"):
         if opts[key] < 1:
             return _fail(f"{key} must be at least 1, got {opts[key]}")
+    if opts["video_format"] not in VIDEO_FORMATS:
+        return _fail(f"unknown video_format {opts['video_format']!r}; valid: "
+                     f"{', '.join(VIDEO_FORMATS)}")
     try:
         report = evaluate_run(out, opts["episodes"], opts["seed"], opts["eval_seed"],
-                              opts["video"], opts["width"], opts["height"])
+                              opts["video"], opts["width"], opts["height"],
+                              video_format=opts["video_format"])
     except ValueError as e:
         return _fail(str(e))
     mean = report["mean"]

@@ -56,6 +56,8 @@ def test_evaluate_errors_are_one_line(trained, tmp_path):
         ([f"out={tmp_path}"], "not a run directory"),
         ([f"out={trained}", "seed=7"], "seed 7 was not trained"),
         ([f"out={trained}", "episodes=0"], "episodes must be at least 1"),
+        ([f"out={trained}", "video_format=avi"], "unknown video_format 'avi'; valid: mp4, gif"),
+        ([f"out={trained}", "video=true", "width=63"], "needs an even width and height"),
     ):
         r = _cli("experiments.evaluate", *args)
         assert r.returncode == 1, (args, r.stderr)
@@ -63,26 +65,80 @@ def test_evaluate_errors_are_one_line(trained, tmp_path):
         assert len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
-def test_video_frames_decode_with_the_right_count(tmp_path):
+@pytest.fixture(scope="module")
+def frames():
+    """Five headless frames of ball_run as the ball rolls 1.6 m along the corridor (less
+    than the floor's 2 m checker period, which makes frames 2 m apart look alike)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import envs_mjx
-    from experiments.evaluate import render_frames, write_gif
+    from experiments.evaluate import render_frames
 
     env = envs_mjx.make("ball_run")
     qpos = np.repeat(np.asarray(env.mj_model.qpos0)[None], 5, axis=0)
-    qpos[:, 0] = np.linspace(0.0, 2.0, 5)  # the ball rolls 2 m along the corridor
+    qpos[:, 0] = np.linspace(0.0, 1.6, 5)
     try:
-        frames = render_frames(env, qpos, 64, 48)
+        return render_frames(env, qpos, 64, 48)
     except Exception as e:  # no EGL / OSMesa on this machine
         pytest.skip(f"headless rendering unavailable: {e}")
+
+
+def test_video_frames_decode_with_the_right_count(frames, tmp_path):
+    from experiments.evaluate import write_gif
+
     assert len(frames) == 5 and frames[0].shape == (48, 64, 3)
     assert frames[0].std() > 5  # a scene, not a blank
+    assert np.abs(frames[0].astype(int) - frames[-1]).mean() > 1  # the ball moved
     path = tmp_path / "v.gif"
     write_gif(frames, path, fps=30)
     from PIL import Image
 
     with Image.open(path) as im:
         assert im.n_frames == 5 and im.size == (64, 48)
+
+
+def test_mp4_decodes_to_the_rendered_frames(frames, tmp_path):
+    av = pytest.importorskip("av", reason="PyAV (the video extra) is not installed")
+    from experiments.evaluate import write_mp4
+
+    path = tmp_path / "v.mp4"
+    codec = write_mp4(frames, path, fps=30)
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        assert stream.codec_context.name == ("h264" if codec == "libx264" else "mpeg4")
+        decoded = [f.to_ndarray(format="rgb24") for f in container.decode(stream)]
+        assert float(stream.average_rate) == pytest.approx(30, rel=1e-3)
+    assert len(decoded) == len(frames) and decoded[0].shape == (48, 64, 3)
+    # lossy, but each decoded frame is nearest to the frame it encodes
+    err = np.array([[np.abs(d.astype(int) - f).mean() for f in frames] for d in decoded])
+    assert np.all(err.argmin(axis=1) == np.arange(len(frames))), err
+
+
+@pytest.mark.slow
+def test_evaluate_writes_the_mp4_of_its_first_episode(tmp_path):
+    """On a real task (probe envs have no MuJoCo model to render): a tiny td3 run, then
+    evaluate video=true; the MP4 decodes to one frame per rendered step."""
+    av = pytest.importorskip("av", reason="PyAV (the video extra) is not installed")
+    out = tmp_path / "run"
+    r = _cli("experiments.run", "env=ball_run", "steps=500", "chunk_steps=250",
+             "td3.hidden=16,16", "td3.batch_size=32", "td3.warmup_steps=200", f"out={out}")
+    assert r.returncode == 0, r.stderr[-2000:]
+    r = _cli("experiments.evaluate", f"out={out}", "episodes=2", "video=true",
+             "width=96", "height=64")
+    if r.returncode and ("EGL" in r.stderr or "OSMesa" in r.stderr):
+        pytest.skip(f"headless rendering unavailable: {r.stderr[-300:]}")
+    assert r.returncode == 0, r.stderr[-2000:]
+    report = json.loads((out / "eval.json").read_text())
+    assert report["video"] == "eval_episode0.mp4"
+    import envs_mjx
+    from experiments.evaluate import FRAME_RATE
+
+    env = envs_mjx.make("ball_run")
+    every = max(1, round(1.0 / (float(env.dt) * FRAME_RATE)))
+    rendered = len(range(0, env.episode_length + 1, every))  # the start, then each step
+    with av.open(str(out / "eval_episode0.mp4")) as container:
+        frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
+    assert len(frames) == report["video_frames"] == rendered
+    assert frames[0].shape == (64, 96, 3) and frames[0].std() > 5
 
 
 def test_hiro_policy_redecides_every_c_steps_and_moves_the_goal_between():
