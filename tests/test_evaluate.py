@@ -113,6 +113,15 @@ def test_mp4_decodes_to_the_rendered_frames(frames, tmp_path):
     assert np.all(err.argmin(axis=1) == np.arange(len(frames))), err
 
 
+def test_mp4_without_pyav_names_the_install_command(monkeypatch):
+    from experiments.evaluate import check_video_writer
+
+    monkeypatch.setitem(sys.modules, "av", None)  # import av -> ImportError
+    with pytest.raises(ValueError, match=r"needs PyAV.*pip install 'av==.*gif"):
+        check_video_writer("mp4", 64, 48)
+    check_video_writer("gif", 63, 47)  # Pillow's GIF: any size, no PyAV
+
+
 @pytest.mark.slow
 def test_evaluate_writes_the_mp4_of_its_first_episode(tmp_path):
     """On a real task (probe envs have no MuJoCo model to render): a tiny td3 run, then
