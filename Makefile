@@ -6,10 +6,11 @@ STAMP := $(VENV)/.installed
 REF_STAMP := $(VENV)/.installed-reference
 PEERS_STAMP := $(VENV)/.installed-peers
 RAY_STAMP := $(VENV)/.installed-ray
+WANDB_STAMP := $(VENV)/.installed-wandb
 # Compiled XLA programs are cached across runs and test sessions (see README, "Speed").
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.jax_cache
 
-.PHONY: setup ray run test test-slow bench peers reference record-reference clean
+.PHONY: setup ray wandb run test test-slow bench peers reference record-reference clean
 
 setup: $(STAMP)
 
@@ -37,8 +38,15 @@ test-slow: $(RAY_STAMP)
 ray: $(RAY_STAMP)
 
 $(RAY_STAMP): $(STAMP)
-	$(PY) -m pip install -q -e '.[test,gym,ray]'
+	$(PY) -m pip install -q -e '.[test,gym,video,ray]'
 	touch $(RAY_STAMP)
+
+# wandb 0.31.0 for `experiments.run wandb=true` (optional; TensorBoard needs none).
+wandb: $(WANDB_STAMP)
+
+$(WANDB_STAMP): $(STAMP)
+	$(PY) -m pip install -q -e '.[test,gym,video,wandb]'
+	touch $(WANDB_STAMP)
 
 # The real pybullet benchmark, only for recording reference data and measuring peers.
 reference: $(REF_STAMP)

@@ -34,6 +34,7 @@ from pathlib import Path
 from envs_mjx import PRESET_NAMES
 from experiments.cli import HELP_WORDS, parse_overrides
 from shrl_jax import configs
+from shrl_jax.live_log import check_wandb
 from shrl_jax.registry import (
     ALGOS,
     RUN_CONTROL_FIELDS,
@@ -214,6 +215,8 @@ def _main(dist: dict, argv: list[str]) -> int:
     cfg, given, want_help = parse(argv)
     try:
         validate(cfg)
+        if cfg.wandb:  # before the run directory is made
+            check_wandb()
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
     if want_help:

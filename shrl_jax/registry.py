@@ -99,6 +99,10 @@ class RunSettings(LoopConfig):
     """Continue the run in `out` from its last checkpoint."""
     overwrite: bool = False
     """Replace an existing run directory."""
+    wandb: bool = False
+    """Also log to Weights & Biases, one wandb run per seed (the wandb extra)."""
+    wandb_project: str = "shrl-jax"
+    """The wandb project of wandb=true."""
     safety: SafetyConfig = dataclasses.field(default_factory=SafetyConfig)
     """The safety layer of the safe_* algorithms."""
 
@@ -121,7 +125,8 @@ RunConfig.__doc__ = (
 
 
 # Fields that say where and how a run is stored, not what is trained.
-RUN_CONTROL_FIELDS = ("out", "resume", "overwrite", "keep_checkpoints")
+RUN_CONTROL_FIELDS = ("out", "resume", "overwrite", "keep_checkpoints", "wandb",
+                      "wandb_project")
 
 
 def validate(cfg: RunConfig) -> None:

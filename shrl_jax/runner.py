@@ -38,7 +38,8 @@ import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from shrl_jax.live_log import TensorBoardLog, progress_bar, time_left
+from shrl_jax import configs
+from shrl_jax.live_log import LiveLogs, progress_bar, time_left
 from shrl_jax.registry import RunConfig, make_env, make_train, seed_keys
 from shrl_jax.run_files import (
     CSV_COLUMNS,
@@ -207,7 +208,9 @@ class Run:
         tb = None
         if is_writer():
             seeds = list(range(cfg.seed, cfg.seed + cfg.seeds))
-            tb = TensorBoardLog(self.out, seeds, purge_step=t * cfg.num_envs + 1 if t else None)
+            tb = LiveLogs(self.out, seeds, resumed_at=t * cfg.num_envs if t else None,
+                          wandb=cfg.wandb, wandb_project=cfg.wandb_project,
+                          config=configs.to_dict(cfg))
 
         t_compile = time.perf_counter()
         # A compile has its own bound and does not feed the chunks' adaptive deadline.

@@ -23,7 +23,7 @@ SHRL_LAYERS = (
     ("registry", "sharding", "evaluation"),  # knows every algorithm; seeds over
     # devices; a trained policy on fresh starts
     ("run_files",),  # a run directory's files
-    ("live_log",),  # TensorBoard files, the progress bar
+    ("live_log",),  # the live log sinks (TensorBoard, wandb), the progress bar
     ("runner",),  # the host side of a run
 )
 

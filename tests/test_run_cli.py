@@ -136,6 +136,78 @@ def test_tensorboard_holds_the_csv_metrics(reference):
             np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5, err_msg=key)
 
 
+def _wandb_records(path: Path):
+    """The protobuf records of an offline run's .wandb file, decoded with wandb's own
+    schema. The file is a 7-byte header (`:W&B`, magic, version) and then LevelDB's log
+    format: 32 KiB blocks of records, each a 7-byte header (crc, length, type: 1 whole,
+    2 first, 3 middle, 4 last piece) and its bytes."""
+    from wandb.proto import wandb_internal_pb2
+
+    data = path.read_bytes()
+    assert data[:4] == b":W&B"
+    pos, block, pending = 7, 32768, b""
+    while pos + 7 <= len(data):
+        if block - pos % block < 7:  # a block's tail too short for a header: padding
+            pos += block - pos % block
+            continue
+        length, kind = int.from_bytes(data[pos + 4 : pos + 6], "little"), data[pos + 6]
+        pending += data[pos + 7 : pos + 7 + length]
+        pos += 7 + length
+        if kind in (1, 4):
+            record = wandb_internal_pb2.Record()
+            record.ParseFromString(pending)
+            yield record
+            pending = b""
+
+
+def test_wandb_offline_logs_what_tensorboard_has(tmp_path):
+    """wandb=true offline (no network): one wandb run per seed whose history, read back
+    from the .wandb file, holds the same values at the same env steps as TensorBoard."""
+    pytest.importorskip("wandb", reason="the wandb extra is not installed")
+    out, wandb_dir = tmp_path / "run", tmp_path / "wandb"
+    wandb_dir.mkdir()
+    env = {**_env(), "WANDB_MODE": "offline", "WANDB_DIR": str(wandb_dir),
+           "WANDB_SILENT": "true", "WANDB_ERROR_REPORTING": "false"}
+    env.pop("WANDB_API_KEY", None)
+    proc = subprocess.run(
+        [sys.executable, "-m", "experiments.run", *ARGS, "wandb=true", "wandb_project=t",
+         f"out={out}"],
+        env=env, check=False, capture_output=True, text=True, timeout=TIMEOUT,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    files = sorted(wandb_dir.glob("wandb/offline-run-*/run-*.wandb"))
+    assert len(files) == 2  # one per seed
+    history = {}
+    for path in files:
+        records = list(_wandb_records(path))
+        run = next(r.run for r in records if r.WhichOneof("record_type") == "run")
+        assert run.run_group == "run" and run.project == "t"
+        seed = int(run.display_name.rpartition("seed_")[2])
+        history[seed] = [
+            {i.key or ".".join(i.nested_key): json.loads(i.value_json)
+             for i in r.history.item}
+            for r in records if r.WhichOneof("record_type") == "history"
+        ]
+    assert sorted(history) == [0, 1]
+    for seed, rows in history.items():
+        assert [r["env_steps"] for r in rows] == [200 * i for i in range(1, 13)]
+        for tag in ("episode/return", "episode/cost", "loss/critic", "train/reward"):
+            got = [(r["env_steps"], round(r[tag], 5)) for r in rows]
+            assert np.allclose(got, _scalars(out, seed, tag), atol=2e-5), tag
+
+
+def test_wandb_without_wandb_installed_is_one_line_and_makes_no_dir(tmp_path,
+                                                                    monkeypatch):
+    monkeypatch.setitem(sys.modules, "wandb", None)  # import wandb -> ImportError
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as e:
+        run_cli.main([*ARGS, "wandb=true", f"out={out}"])
+    msg = str(e.value.code)
+    assert msg.startswith("error: wandb=true needs wandb") and "\n" not in msg
+    assert "pip install 'wandb==" in msg and "make wandb" in msg
+    assert not out.exists()
+
+
 def test_refuses_to_overwrite(reference, capsys):
     out, _ = reference
     with pytest.raises(SystemExit, match="already exists"):
