@@ -49,10 +49,13 @@ $(WANDB_STAMP): $(STAMP)
 	touch $(WANDB_STAMP)
 
 # The real pybullet benchmark, only for recording reference data and measuring peers.
+# bullet-safety-gym 1.4.0 without its deps: it pins gymnasium~=0.28.1 but runs under the
+# gymnasium 1.4 that the gym extra keeps (pip warns about that pin once).
 reference: $(REF_STAMP)
 
 $(REF_STAMP): $(STAMP)
-	$(PY) -m pip install -q -e '.[test,reference]'
+	$(PY) -m pip install -q -e '.[test,gym,video,reference]'
+	$(PY) -m pip install -q --no-deps bullet-safety-gym==1.4.0
 	touch $(REF_STAMP)
 
 record-reference: $(REF_STAMP)
@@ -64,7 +67,7 @@ peers: $(PEERS_STAMP)
 
 $(PEERS_STAMP): $(REF_STAMP)
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[test,reference,peers]'
+	$(PY) -m pip install -q -e '.[test,gym,video,reference,peers]'
 	touch $(PEERS_STAMP)
 
 bench: $(PEERS_STAMP)

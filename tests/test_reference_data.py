@@ -1,4 +1,5 @@
-"""Checks of the recorded pybullet reference data in tests/data (no pybullet needed).
+"""Checks of the recorded pybullet reference data in tests/data (no pybullet needed), and,
+where the reference is installed (`make reference`), that re-recording reproduces it.
 
 The files are made by `python -m experiments.record_reference` (see tests/data/README.md).
 """
@@ -131,3 +132,39 @@ def test_wall_hits_rebound_spread():
 def test_total_size_small():
     total = sum(os.path.getsize(os.path.join(DATA, f)) for f in os.listdir(DATA))
     assert total < 2.5e6
+
+
+@pytest.mark.parametrize("task,seq", [("ball_run", "random_1"), ("car_run", "random_0")])
+def test_rerecording_reproduces_the_file(task, seq, tmp_path):
+    """The reference under this environment's gymnasium (1.4; the files were recorded
+    under 0.28.1) gives the recorded trajectory: the physics bit for bit, rewards and
+    observations within float rounding. In a subprocess: bullet-safety-gym's import
+    redirects the C stderr, which pytest's capture does not allow."""
+    import importlib.util
+    import subprocess
+    import sys
+
+    if importlib.util.find_spec("bullet_safety_gym") is None:
+        pytest.skip("the reference is not installed (make reference)")
+    out = tmp_path / "new.npz"
+    code = (
+        "import sys, numpy as np\n"
+        "from experiments import reference_env as ref\n"
+        "from experiments.record_reference import TASKS, sequences\n"
+        "task, seq, out = sys.argv[1:]\n"
+        "actions, seed, warm, _ = sequences(task)[seq]\n"
+        "np.savez(out, **ref.record(TASKS[task], actions, seed, warmup_actions=warm))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code, task, seq, str(out)], check=False,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    with np.load(out) as f:
+        new = {k: f[k] for k in f.files}
+    old = _load(f"{task}_{seq}")
+    assert set(new) <= set(old)
+    for key, value in new.items():
+        want = old[key]
+        if key in ("pos", "vel", "ang_vel", "quat", "cost") or value.dtype.kind != "f":
+            np.testing.assert_array_equal(value, want, err_msg=key)
+        else:
+            np.testing.assert_allclose(value, want, rtol=0, atol=1e-12, err_msg=key)
