@@ -284,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
                            choices={"peer": PEERS})
     if not available():
         print(
-            "error: the peers are not installed (pip install -e '.[peers]')",
+            "error: the peers are not installed (make peers)",
             file=sys.stderr,
         )
         return 2
