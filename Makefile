@@ -50,7 +50,7 @@ $(WANDB_STAMP): $(STAMP)
 
 # The real pybullet benchmark, only for recording reference data and measuring peers.
 # bullet-safety-gym 1.4.0 without its deps: it pins gymnasium~=0.28.1 but runs under the
-# gymnasium 1.4 that the gym extra keeps (pip warns about that pin once).
+# gymnasium 1.4 that the gym extra keeps (`pip check` names that pin; nothing else does).
 reference: $(REF_STAMP)
 
 $(REF_STAMP): $(STAMP)
