@@ -205,12 +205,12 @@ class Run:
             if is_writer():
                 atomic_write(metrics_path, ",".join(CSV_COLUMNS) + "\n")
 
-        tb = None
+        logs = None
         if is_writer():
             seeds = list(range(cfg.seed, cfg.seed + cfg.seeds))
-            tb = LiveLogs(self.out, seeds, resumed_at=t * cfg.num_envs if t else None,
-                          wandb=cfg.wandb, wandb_project=cfg.wandb_project,
-                          config=configs.to_dict(cfg))
+            logs = LiveLogs(self.out, seeds, resumed_at=t * cfg.num_envs if t else None,
+                            wandb=cfg.wandb, wandb_project=cfg.wandb_project,
+                            config=configs.to_dict(cfg))
 
         t_compile = time.perf_counter()
         # A compile has its own bound and does not feed the chunks' adaptive deadline.
@@ -251,16 +251,16 @@ class Run:
                         os.fsync(f.fileno())
             t += done_steps
             train_s += chunk_s
-            if tb is not None:
-                tb.chunk(t * cfg.num_envs, rows, CSV_COLUMNS, diag, keys)
+            if logs is not None:
+                logs.chunk(t * cfg.num_envs, rows, CSV_COLUMNS, diag, keys)
             self._save(index + 1, state, t, train_s)
             recent = (recent + rows)[-max(1, cfg.seeds * cfg.num_envs * 2) :]
             self._progress(metrics, t, chunk_s, done_steps, recent)
 
         if self.ckpt is not None:
             self.ckpt.close()
-        if tb is not None:
-            tb.close()
+        if logs is not None:
+            logs.close()
         return self._finish(compile_s, train_s)
 
     def _replicated(self, tree):
