@@ -6,8 +6,8 @@ the pybullet reference's single env, all on uniformly random actions with resets
 
 This is what a NumPy or PyTorch learner sees: one host round trip per step() call, arrays
 copied out. The reference (bullet-safety-gym 1.4.0) is timed in this interpreter when it is
-installed here, or in `reference_python=` (its pip metadata pins gymnasium 0.28, so it often
-lives in another environment). Figures are medians of the repeats that no other process
+installed here (`make reference` does, beside gymnasium 1.4), or in `reference_python=`
+(another environment's Python, e.g. one with the gymnasium 0.28 its metadata pins). Figures are medians of the repeats that no other process
 disturbed (experiments.bench.timing). Prints a markdown table.
 """
 
