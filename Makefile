@@ -6,10 +6,11 @@ STAMP := $(VENV)/.installed
 REF_STAMP := $(VENV)/.installed-reference
 PEERS_STAMP := $(VENV)/.installed-peers
 RAY_STAMP := $(VENV)/.installed-ray
+WANDB_STAMP := $(VENV)/.installed-wandb
 # Compiled XLA programs are cached across runs and test sessions (see README, "Speed").
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.jax_cache
 
-.PHONY: setup ray run test test-slow bench peers reference record-reference clean
+.PHONY: setup ray wandb run test test-slow bench peers reference record-reference clean
 
 setup: $(STAMP)
 
@@ -17,7 +18,7 @@ $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (set PYTHON=/path/to/python3.11)"; exit 1; }
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[test,gym]'
+	$(PY) -m pip install -q -e '.[test,gym,video]'
 	touch $(STAMP)
 
 # The main job: a short safe-HIRO demonstration on ball_run (the paper's method; the first
@@ -37,14 +38,24 @@ test-slow: $(RAY_STAMP)
 ray: $(RAY_STAMP)
 
 $(RAY_STAMP): $(STAMP)
-	$(PY) -m pip install -q -e '.[test,gym,ray]'
+	$(PY) -m pip install -q -e '.[test,gym,video,ray]'
 	touch $(RAY_STAMP)
 
+# wandb 0.31.0 for `experiments.run wandb=true` (optional; TensorBoard needs none).
+wandb: $(WANDB_STAMP)
+
+$(WANDB_STAMP): $(STAMP)
+	$(PY) -m pip install -q -e '.[test,gym,video,wandb]'
+	touch $(WANDB_STAMP)
+
 # The real pybullet benchmark, only for recording reference data and measuring peers.
+# bullet-safety-gym 1.4.0 without its deps: it pins gymnasium~=0.28.1 but runs under the
+# gymnasium 1.4 that the gym extra keeps (`pip check` names that pin; nothing else does).
 reference: $(REF_STAMP)
 
 $(REF_STAMP): $(STAMP)
-	$(PY) -m pip install -q -e '.[test,reference]'
+	$(PY) -m pip install -q -e '.[test,gym,video,reference]'
+	$(PY) -m pip install -q --no-deps bullet-safety-gym==1.4.0
 	touch $(REF_STAMP)
 
 record-reference: $(REF_STAMP)
@@ -56,7 +67,7 @@ peers: $(PEERS_STAMP)
 
 $(PEERS_STAMP): $(REF_STAMP)
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[test,reference,peers]'
+	$(PY) -m pip install -q -e '.[test,gym,video,reference,peers]'
 	touch $(PEERS_STAMP)
 
 bench: $(PEERS_STAMP)
