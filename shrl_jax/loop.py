@@ -148,6 +148,28 @@ def is_env_step_metric(key: str) -> bool:
     return key in ENV_STEP_METRICS or key.startswith(("episode/", "safety/"))
 
 
+UPDATES = "train/updates"
+"""The update count an algorithm may report each step (1 on steps with an update, 0
+elsewhere); `train/updates_<level>` is one level's (e.g. HIRO's `_low`, `_high`)."""
+
+
+def update_count_key(key: str, keys) -> str | None:
+    """The update count `key` is averaged over in a chunk's diagnostics, or None.
+
+    A metric whose name ends in `_<level>` goes with `train/updates_<level>` where the
+    algorithm reports that count (HIRO's `train/q_high` updates every c steps); any
+    other with `train/updates` where reported; never an env-step metric or a count.
+    """
+    if key == UPDATES or key.startswith(UPDATES + "_") or is_env_step_metric(key):
+        return None
+    name = key.rsplit("/", 1)[-1]
+    if "_" in name:
+        level_count = f"{UPDATES}_{name.rsplit('_', 1)[1]}"
+        if level_count in keys:
+            return level_count
+    return UPDATES if UPDATES in keys else None
+
+
 def step_metrics(nxt, safety_metrics: dict, *algo_metrics: dict) -> dict:
     """The metrics every algorithm's step reports, each [seed, ...]: the episode metrics
     (`episode_metrics`), the mean reward, the env's health, the shield's per-action

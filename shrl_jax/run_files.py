@@ -106,11 +106,12 @@ def diagnostic_rows(
 
     Update-time metrics are zero on steps without an update (warm-up, TRPO's rollout
     steps, HIRO's high level between decisions) and must not be diluted by them: a
-    `loss/*` metric is averaged over its non-zero steps; where the algorithm reports
-    `train/updates` (1 on steps with an update), a metric that is zero on every step
-    without one is averaged over the update steps, unless it is one of the env-step
-    metrics (`loop.is_env_step_metric`: reward, env health, the shield's), which
-    can be zero between updates by chance (safe-TRPO's `safety/box_infeasible` was
+    `loss/*` metric is averaged over its non-zero steps; any other metric with an
+    update count (`loop.update_count_key`: `train/updates`, or a level's
+    `train/updates_<level>` for its `*_<level>` metrics) that is zero on every step
+    without an update is averaged over the update steps. The env-step metrics
+    (`loop.is_env_step_metric`: reward, env health, the shield's) never are: they can
+    be zero between updates by chance (safe-TRPO's `safety/box_infeasible` was
     inflated that way).
     """
     rows = []
@@ -121,14 +122,13 @@ def diagnostic_rows(
             k: np.asarray(metrics[k])[s, :steps].reshape(steps, -1).mean(axis=1)
             for k in keys
         }
-        updates = per_step.get("train/updates")
         for k in keys:
             v = per_step[k]
+            count = loop.update_count_key(k, per_step)
             if k.startswith("loss/"):
                 v = v[v != 0]
-            elif (updates is not None and k != "train/updates"
-                  and not loop.is_env_step_metric(k)):
-                idle = updates == 0
+            elif count is not None:
+                idle = per_step[count] == 0
                 if idle.any() and (~idle).any() and not np.any(v[idle]):
                     v = v[~idle]
             row.append(_fmt(v.mean()) if v.size else "0")

@@ -25,6 +25,7 @@ from shrl_jax.algos.hiro import HIROConfig
 from shrl_jax.algos.hiro_goals import HighTransition
 from shrl_jax.algos.td3 import TD3Config
 from shrl_jax.registry import RunConfig, make_train, run_defaults, seed_keys, validate
+from shrl_jax.run_files import diagnostic_keys, diagnostic_rows
 from shrl_jax.safety import projection as safety_layer
 from shrl_jax.safety.cost_model import CostModel
 from shrl_jax.safety.shield import Shield
@@ -417,8 +418,36 @@ def test_updates_follow_the_schedule(run):
     high = (t >= warm) & (t % C == C - 1)
     assert np.all(m["loss/critic_high"][:, high] > 0.0)
     assert np.all(m["loss/critic_high"][:, ~high] == 0.0)
-    picked = m["hiro/relabel_original"] + m["hiro/relabel_diff"]
+    picked = m["hiro/relabel_original_high"] + m["hiro/relabel_diff_high"]
     assert np.all(picked[:, high] <= 1.0) and np.all(picked[:, high] >= 0.0)
+
+
+def test_each_level_metric_is_averaged_over_its_own_update_steps(run):
+    """train_metrics.csv: a high-level metric is the mean over the c-th steps the high
+    level learned on (averaged over every step it would read ~1/c of its value), a
+    low-level one over the steps after the low level's warm-up."""
+    _, _, _, m = run
+    keys = diagnostic_keys(m)
+    (row, _) = diagnostic_rows(m, keys, CFG, t_end=CFG.steps, steps=CFG.steps)
+    got = dict(zip(["seed", "chunk", "env_steps", *keys], row))
+    t = np.arange(CFG.steps)
+    high = (t >= WARMUP) & (t % C == C - 1)
+    low = t >= WARMUP
+    np.testing.assert_array_equal(m["train/updates_high"][0], high)
+    np.testing.assert_array_equal(m["train/updates_low"][0], low)
+    for name, steps in (
+        ("train/q_high", high),
+        ("hiro/relabel_original_high", high),
+        ("hiro/relabel_diff_high", high),
+        ("train/q_low", low),
+    ):
+        want = np.mean(m[name][0][steps])
+        assert float(got[name]) == pytest.approx(want, rel=1e-6, abs=1e-9), name
+    # The test can tell the two apart: the plain mean is high.mean() ~ 1/4 of it.
+    q_high = m["train/q_high"][0]
+    assert abs(np.mean(q_high[high])) > 1e-3
+    assert float(got["train/q_high"]) != pytest.approx(np.mean(q_high), rel=0.1)
+    assert float(got["train/updates_high"]) == pytest.approx(high.mean())
 
 
 def test_same_seed_same_metrics_seeds_differ_no_nans(run):

@@ -145,6 +145,50 @@ def test_final_obs_is_stored_as_next_obs(constant):
     assert not same[ends].any()
 
 
+def test_mean_actor_loss_by_hand():
+    losses = jnp.array([-2.0, 5.0, -4.0])
+    assert float(td3.mean_actor_loss(losses, jnp.array([1.0, 0.0, 1.0]))) == -3.0
+    assert float(td3.mean_actor_loss(losses, jnp.array([0.0, 1.0, 0.0]))) == 5.0
+    assert float(td3.mean_actor_loss(losses, jnp.zeros(3))) == 0.0
+
+
+# Three updates per step, an actor update every second: steps alternate 2 and 1 actor
+# updates. The actor is frozen (lr 0), so every actor loss is -Q1(s, pi(s)) of a critic
+# that learns Q = 1 / (1 - gamma) = 2 everywhere (probe_constant).
+FROZEN_ACTOR = RunConfig(
+    env="probe_constant",
+    seeds=1,
+    steps=1200,
+    num_envs=4,
+    td3=TD3Config(
+        hidden=(16,),
+        batch_size=64,
+        warmup_steps=100,
+        gamma=0.5,
+        tau=0.05,
+        critic_lr=3e-3,
+        actor_lr=0.0,
+        updates_per_step=3,
+        policy_delay=2,
+    ),
+)
+
+
+def test_actor_loss_is_the_mean_over_the_steps_actor_updates():
+    _, _, _, metrics = _trained(FROZEN_ACTOR)
+    warm = td3.warmup_iterations(FROZEN_ACTOR.loop, FROZEN_ACTOR.td3)
+    made = np.asarray(metrics["train/actor_updates"])[0, warm:]
+    np.testing.assert_array_equal(made[:4], [2, 1, 2, 1])
+    late = slice(len(made) // 2, None)
+    loss = np.asarray(metrics["loss/actor"])[0, warm:][late]
+    two, one = loss[made[late] == 2], loss[made[late] == 1]
+    # -2 per update on both kinds of step (a sum would read -4 on the two-update ones).
+    np.testing.assert_allclose(two.mean(), -2.0, atol=0.1)
+    np.testing.assert_allclose(one.mean(), -2.0, atol=0.1)
+    np.testing.assert_array_equal(metrics["train/updates"][0, warm:], 1.0)
+    np.testing.assert_array_equal(metrics["train/updates"][0, :warm], 0.0)
+
+
 def test_same_seed_same_metrics_and_seeds_differ(bandit):
     _, train, state, metrics = bandit
     _, metrics2 = train(seed_keys(BANDIT))

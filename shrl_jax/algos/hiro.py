@@ -24,8 +24,10 @@ Two TD3 levels (`shrl_jax.algos.td3.TD3`), vmapped over seeds like every algorit
 
 Updates: `hiro.low.updates_per_step` low updates every trainer step and
 `hiro.high.updates_per_step` high updates every c steps, each level after its own
-`warmup_steps` of uniform random actions or goals. Replay buffers are capped at what
-the run can fill (`low_capacity`, `high_capacity`). The goal ranges and the defaults'
+`warmup_steps` of uniform random actions or goals. Each level reports its update
+count (`train/updates_low`, `train/updates_high`: 1 on steps it updated), over whose
+steps the diagnostics average its `*_low` / `*_high` metrics (`loop.update_count_key`).
+Replay buffers are capped at what the run can fill (`low_capacity`, `high_capacity`). The goal ranges and the defaults'
 measurements: README ("HIRO's defaults").
 """
 
@@ -49,7 +51,14 @@ from shrl_jax.algos.hiro_goals import (
     low_observation,
     relabel,
 )
-from shrl_jax.algos.td3 import TD3, TD3Config, TD3State, Transition, validate_config
+from shrl_jax.algos.td3 import (
+    TD3,
+    TD3Config,
+    TD3State,
+    Transition,
+    mean_actor_loss,
+    validate_config,
+)
 from shrl_jax.loop import (
     Algorithm,
     LoopConfig,
@@ -279,13 +288,15 @@ def make_train(loop: LoopConfig, h: HIROConfig, env, shield: Shield) -> Trainer:
             index = t * n_upd + j
             delayed = index % h.low.policy_delay == 0
             agent, m = low.update(agent, batch, k_update, delayed)
+            m["delayed"] = delayed
             return (agent, key), m
 
         (agent, _), m = jax.lax.scan(one, (agent, key), jnp.arange(n_upd))
         return agent, {
             "loss/critic_low": jnp.mean(m["loss/critic"]),
-            "loss/actor_low": jnp.sum(m["loss/actor"]),
+            "loss/actor_low": mean_actor_loss(m["loss/actor"], m["delayed"]),
             "train/q_low": jnp.mean(m["train/q_mean"]),
+            "train/updates_low": jnp.ones((), jnp.float32),
         }
 
     def learn_high(agent, low_params, buffer, key, t):
@@ -313,17 +324,19 @@ def make_train(loop: LoopConfig, h: HIROConfig, env, shield: Shield) -> Trainer:
             index = (t // c) * n_upd + j
             delayed = index % h.high.policy_delay == 0
             agent, m = high.update(agent, tr, k_update, delayed)
-            m["hiro/relabel_original"] = jnp.mean(best == 0)
-            m["hiro/relabel_diff"] = jnp.mean(best == 1)
+            m["delayed"] = delayed
+            m["relabel_original"] = jnp.mean(best == 0)
+            m["relabel_diff"] = jnp.mean(best == 1)
             return (agent, key), m
 
         (agent, _), m = jax.lax.scan(one, (agent, key), jnp.arange(n_upd))
         return agent, {
             "loss/critic_high": jnp.mean(m["loss/critic"]),
-            "loss/actor_high": jnp.sum(m["loss/actor"]),
+            "loss/actor_high": mean_actor_loss(m["loss/actor"], m["delayed"]),
             "train/q_high": jnp.mean(m["train/q_mean"]),
-            "hiro/relabel_original": jnp.mean(m["hiro/relabel_original"]),
-            "hiro/relabel_diff": jnp.mean(m["hiro/relabel_diff"]),
+            "train/updates_high": jnp.ones((), jnp.float32),
+            "hiro/relabel_original_high": jnp.mean(m["relabel_original"]),
+            "hiro/relabel_diff_high": jnp.mean(m["relabel_diff"]),
         }
 
     def record(s: HIROState, raw, correction, nxt, new_goal):
@@ -429,7 +442,12 @@ def make_train(loop: LoopConfig, h: HIROConfig, env, shield: Shield) -> Trainer:
             s, raw, correction, nxt, new_goal
         )
         zeros = lambda names: {n: jnp.zeros((n_seeds,)) for n in names}
-        low_names = ("loss/critic_low", "loss/actor_low", "train/q_low")
+        low_names = (
+            "loss/critic_low",
+            "loss/actor_low",
+            "train/q_low",
+            "train/updates_low",
+        )
         agent_low, low_m = jax.lax.cond(
             t >= warm_low,
             lambda a, b, kk: jax.vmap(learn_low, in_axes=(0, 0, 0, None))(a, b, kk, t),
@@ -442,8 +460,9 @@ def make_train(loop: LoopConfig, h: HIROConfig, env, shield: Shield) -> Trainer:
             "loss/critic_high",
             "loss/actor_high",
             "train/q_high",
-            "hiro/relabel_original",
-            "hiro/relabel_diff",
+            "train/updates_high",
+            "hiro/relabel_original_high",
+            "hiro/relabel_diff_high",
         )
         agent_high, high_m = jax.lax.cond(
             (t >= warm_high) & (t % c == c - 1),

@@ -276,6 +276,14 @@ class TD3:
 
 
 # ---------------------------------------------------------------------------- the trainer
+def mean_actor_loss(losses: jax.Array, made: jax.Array) -> jax.Array:
+    """A step's actor loss: the mean of `losses` [n] over the updates where `made` [n]
+    is 1 (0 where none was made), so that it reads as one update's loss whatever
+    updates_per_step and policy_delay are (a sum would read a multiple of it)."""
+    made = made.astype(losses.dtype)
+    return jnp.sum(losses * made) / jnp.maximum(jnp.sum(made), 1.0)
+
+
 def warmup_iterations(loop: LoopConfig, cfg: TD3Config) -> int:
     """Trainer steps of uniform random actions before learning starts."""
     return math.ceil(cfg.warmup_steps / loop.num_envs)
@@ -363,11 +371,14 @@ def make_train(loop: LoopConfig, cfg: TD3Config, env, shield) -> Trainer:
             return (agent, key), m
 
         (agent, _), m = jax.lax.scan(one, (agent, key), jnp.arange(n_upd))
-        m = {
-            k: jnp.sum(v) if k in ("train/actor_updates", "loss/actor") else jnp.mean(v)
-            for k, v in m.items()
+        made = m["train/actor_updates"]
+        return agent, {
+            "loss/critic": jnp.mean(m["loss/critic"]),
+            "loss/actor": mean_actor_loss(m["loss/actor"], made),
+            "train/q_mean": jnp.mean(m["train/q_mean"]),
+            "train/actor_updates": jnp.sum(made),
+            "train/updates": jnp.ones((), jnp.float32),
         }
-        return agent, m
 
     def real_step(s: SeedState, t: jax.Array) -> tuple[SeedState, dict]:
         n_seeds = s.key.shape[0]
@@ -396,6 +407,7 @@ def make_train(loop: LoopConfig, cfg: TD3Config, env, shield) -> Trainer:
             "loss/actor": 0.0,
             "train/q_mean": 0.0,
             "train/actor_updates": 0.0,
+            "train/updates": 0.0,
         }
         agent, learn_m = jax.lax.cond(
             t >= warmup,
