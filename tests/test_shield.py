@@ -150,21 +150,29 @@ def test_safe_algo_needs_a_task():
         validate(SAFE_BANDIT)
 
 
-def test_safe_td3_executes_and_stores_projected_actions():
+def test_safe_td3_executes_the_projection_and_stores_the_proposed_action():
     cfg = dataclasses.replace(SAFE_BANDIT, algo="td3")  # validate() passes
     env = make_env(cfg)
     trainer = make_train(cfg, env, shield=FIXED)
     states, metrics = jax.jit(trainer.train)(seed_keys(cfg))
-    # Every bandit step starts a fresh episode, whose constraints c are 0: each
-    # executed (and stored) action must satisfy G a <= H, uniform warm-up included.
-    stored = np.asarray(states.buffer.data.action)  # [seed, capacity, 2]
+    # The buffer holds the proposals (uniform warm-up draws, then pi + noise), not a*:
+    # many break G a <= H, which every executed action keeps (each bandit step starts
+    # a fresh episode, whose constraints c are 0).
+    stored = np.asarray(states.buffer.data.action)  # [seed, step * env, 2]
     assert stored.shape[1] == cfg.steps
     pred = np.einsum("ka,sna->snk", G, stored)
-    assert np.all(pred <= H + 1e-5)
-    assert np.mean(np.abs(stored[..., 0]) > 0.3) < 0.2  # the box alone allows +-1
+    assert np.mean(np.any(pred > H + 1e-5, axis=-1)) > 0.2
+    # What the env executed is the shield's projection of exactly those proposals:
+    # the step's correction ||a - a*|| (mean over envs) recomputed from the buffer.
+    obs = np.asarray(states.buffer.data.obs)
+    executed, corr, _ = jax.jit(FIXED.apply)(obs, np.zeros(stored.shape), stored)
+    assert np.all(np.einsum("ka,sna->snk", G, np.asarray(executed)) <= H + 1e-5)
+    per_step = np.asarray(corr).reshape(cfg.seeds, cfg.iterations, cfg.num_envs)
+    np.testing.assert_allclose(
+        per_step.mean(-1), metrics["safety/correction"], rtol=1e-5, atol=1e-6
+    )
     inter = np.asarray(metrics["safety/intervened"])
     assert inter.shape == (2, cfg.iterations) and inter.mean() > 0
-    assert np.all(np.isfinite(np.asarray(metrics["safety/correction"])))
 
 
 @pytest.mark.timeout(600)

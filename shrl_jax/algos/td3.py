@@ -333,8 +333,15 @@ def make_train(loop: LoopConfig, cfg: TD3Config, env, shield) -> Trainer:
     (`envs_mjx.wrappers.wrap_for_training`: truncation and fresh restarts), the transitions
     into the seed's replay buffer (bootstrapping from `info["final_obs"]` across a
     truncation, which is not terminal), and `updates_per_step` updates after warm-up.
-    safe_td3 executes and stores the shield's projection a*: TD3 learns off-policy, so
-    Q(s, a) must be fitted on the action that produced s'.
+
+    safe_td3 executes the shield's projection a* and stores the proposed action a, as
+    safe-HIRO's low level does: the shield is a fixed function of (s, c(s), a), so the
+    env behind it is an MDP in a, and the critic learns Q(s, a) of "propose a, then be
+    shielded". The target's pi'(s') + noise and the actor's pi(s) are proposals too,
+    so target, regression and actor loss all evaluate Q where the data has it. (Storing
+    a* would fit Q on shielded actions but evaluate it at unshielded ones, which the data
+    never contains; shielding those instead would need c(s') in the buffer and the
+    actor's gradient through the projection.)
     """
     venv = wrap_for_training(env)
     algo = TD3(cfg, env.observation_size, env.action_size)
@@ -392,14 +399,14 @@ def make_train(loop: LoopConfig, cfg: TD3Config, env, shield) -> Trainer:
             lambda k: jax.vmap(algo.explore)(s.agent, obs, k),
             k_act,
         )
-        # SAFETY LAYER (safe_td3): execute and store the projection a*.
-        action, _, safety_m = shield.apply(obs, s.env.info["constraints"], proposed)
+        # SAFETY LAYER (safe_td3): execute the projection a*, store the proposal.
+        executed, _, safety_m = shield.apply(obs, s.env.info["constraints"], proposed)
         # ENV STEP. done = 1 on an episode's last step; obs is then the restart and
         # info["final_obs"] the true next observation.
-        nxt = step_envs(venv, s.env, action)
+        nxt = step_envs(venv, s.env, executed)
         terminal = nxt.done * (1.0 - nxt.info["truncation"])
         transition = Transition(
-            obs, action, nxt.reward, nxt.info["final_obs"], terminal
+            obs, proposed, nxt.reward, nxt.info["final_obs"], terminal
         )
         buffer = jax.vmap(replay.add)(s.buffer, transition)
         zero_m = {
