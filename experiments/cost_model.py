@@ -1,7 +1,8 @@
 """Trains (or loads from the cache) the safety layer's cost models; prints the figures.
 
     python -m experiments.cost_model env=ball_run [preset=original] [samples=500000]
-        [epochs=10] [retrain=false] [drift=false] [spawn=env] [seed=0]
+        [epochs=10] [retrain=false] [drift=false] [spawn=env] [drop_invariant=false]
+        [seed=0]
         [eval_samples=200000] [cache_dir=~/.cache/shrl_jax/cost_models]
 
 env=all runs the three tasks in turn. `help` lists the options.
@@ -26,6 +27,7 @@ DEFAULTS = {
     "seed": 0,
     "drift": False,
     "spawn": "env",
+    "drop_invariant": False,
     "retrain": False,
     "cache_dir": "",
 }
@@ -38,6 +40,8 @@ DOCS = {
     "seed": "root seed of data, held-out data, initialisation and shuffling",
     "drift": "true: also learn an action-independent term b(s) (not in the paper)",
     "spawn": "data episode starts: env (the task's own) or wide (across the walls)",
+    "drop_invariant": "true: leave out of the input the obs dims the constraints do not "
+    "depend on (Run: x along the corridor; not in the paper)",
     "retrain": "true: train even when a valid cached model exists (and replace it)",
     "cache_dir": "cache directory (default: $SHRL_CACHE_DIR, else "
     "~/.cache/shrl_jax/cost_models)",
@@ -71,7 +75,8 @@ def format_report(report: dict) -> str:
     losses = tr["loss_per_epoch"]
     lines = [
         f"{report['env']} preset={report['preset']} drift={str(cfg['drift']).lower()} "
-        f"spawn={cfg['spawn']}: "
+        f"spawn={cfg['spawn']} "
+        f"drop_invariant={str(cfg.get('drop_invariant', False)).lower()}: "
         f"{status}",
         f"  cache: {cache['path']}",
         f"  data{when}: {col['train_samples']:,} train + {col['eval_samples']:,} "
@@ -111,6 +116,7 @@ def main(argv: list[str]) -> int:
         seed=cfg["seed"],
         drift=cfg["drift"],
         spawn=cfg["spawn"],
+        drop_invariant=cfg["drop_invariant"],
     )
     try:
         config.validate()

@@ -215,6 +215,31 @@ def test_cache_round_trip(trained, cache_dir, held_out):
     )
 
 
+def test_drop_invariant_makes_the_run_model_the_same_at_every_x():
+    """With drop_invariant the Run model ignores obs[0] = 0.1 x (the walls are y = +-2):
+    g and b at x = 0 and x = 30 m agree exactly, and they still depend on y."""
+    config = dataclasses.replace(SMALL, drop_invariant=True, drift=True)
+    model = cost_model.CostModel.from_config(config, 7, 2, 2, "run")
+    assert model.dropped_inputs == (0,)
+    params = model.init(jax.random.key(0))
+    obs = jax.random.normal(jax.random.key(1), (16, 7))
+    far = obs.at[:, 0].add(3.0)
+    for a, b in zip(model.apply(params, obs), model.apply(params, far)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    moved = model.apply(params, obs.at[:, 1].add(0.1))[0]
+    assert not np.allclose(np.asarray(moved), np.asarray(model.apply(params, obs)[0]))
+    # Without it (the paper's model) x is an input like any other.
+    plain = cost_model.CostModel.from_config(
+        dataclasses.replace(config, drop_invariant=False), 7, 2, 2, "run"
+    )
+    assert plain.dropped_inputs == ()
+    assert not np.allclose(np.asarray(plain.apply(params, obs)[0]),
+                           np.asarray(plain.apply(params, far)[0]))
+    assert cost_model.CostModel.from_config(config, 8, 2, 2, "circle").dropped_inputs == ()
+    with pytest.raises(ValueError, match="no invariant inputs known for task 'maze'"):
+        cost_model.CostModel.from_config(config, 7, 2, 2, "maze")
+
+
 def test_cache_key_covers_config_and_env():
     fp = {"obs_size": 7, "physics": "abc"}
     key = cost_cache.cache_key(ENV, PRESET, SMALL, fp)
@@ -222,6 +247,7 @@ def test_cache_key_covers_config_and_env():
     for other in (
         cost_cache.cache_key(ENV, PRESET, dataclasses.replace(SMALL, seed=1), fp),
         cost_cache.cache_key(ENV, PRESET, dataclasses.replace(SMALL, dropout_rate=0.2), fp),
+        cost_cache.cache_key(ENV, PRESET, dataclasses.replace(SMALL, drop_invariant=True), fp),
         cost_cache.cache_key(ENV, "bsg14", SMALL, fp),
         cost_cache.cache_key(ENV, PRESET, SMALL, {**fp, "physics": "abd"}),
     ):

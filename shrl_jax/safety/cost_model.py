@@ -40,7 +40,10 @@ then projects with ``c + b`` in place of ``c`` (:meth:`CostModel.project` does i
 
 Data coverage (``spawn``): from the tasks' own starts, random actions seldom reach a
 wall (the car never does); ``spawn="wide"`` starts the data episodes across the
-walls instead (:class:`WideSpawn`). ``spawn="env"`` is the default.
+walls instead (:class:`WideSpawn`). ``spawn="env"`` is the default. Input domain
+(``drop_invariant``, off by default): the Run data stay within metres of the origin
+along the corridor while policies run far along it; leaving x out of the input makes
+the model the same at every x, as the constraint is (:data:`INVARIANT_INPUTS`).
 """
 
 from __future__ import annotations
@@ -69,6 +72,25 @@ are arctan of a distance (slope 1 at the wall)."""
 
 SPAWNS = ("env", "wide")
 """Start distributions of the data episodes (CostModelConfig.spawn)."""
+
+INVARIANT_INPUTS = {"run": (0,), "circle": ()}
+"""Per task (`envs_mjx` task name): the observation dims that neither its constraints
+nor their one-step change depend on, which `drop_invariant` leaves out of the model's
+input. Run: obs[0] = 0.1 x, along the corridor (the walls are y = +-2); the data start
+within metres of the origin, trained policies run tens of metres, so g(s) would be
+extrapolated in x. Circle: none; its free axis y is covered by the wide-spawn data
+(|y| <= 6 against the circle's 7) and also enters its extra obs (the distance to the
+circle)."""
+
+
+def invariant_inputs(task_name: str) -> tuple[int, ...]:
+    """`INVARIANT_INPUTS` of a task; ValueError (one line) for an unknown one."""
+    if task_name not in INVARIANT_INPUTS:
+        raise ValueError(
+            f"no invariant inputs known for task {task_name!r}; "
+            f"valid: {', '.join(INVARIANT_INPUTS)}"
+        )
+    return INVARIANT_INPUTS[task_name]
 
 
 # --------------------------------------------------------------------------- config
@@ -102,6 +124,9 @@ class CostModelConfig:
     """Extension, not in the paper: also learn an action-independent term b(s)."""
     spawn: str = "env"
     """Data episode starts: "env" (the task's) or "wide" (across walls: WideSpawn)."""
+    drop_invariant: bool = False
+    """Extension: leave out of the input the obs dims the constraints do not depend on
+    (INVARIANT_INPUTS: Run's x along the corridor)."""
     near_boundary: float = NEAR_BOUNDARY_DEFAULT
     """Report threshold on |c| for 'near the boundary' (see NEAR_BOUNDARY_DEFAULT)."""
 
@@ -204,13 +229,23 @@ class CostModel:
     hidden: tuple[int, ...] = (64, 64)
     dropout_rate: float = 0.1
     drift: bool = False
+    dropped_inputs: tuple[int, ...] = ()
+    """Obs dims the network does not see (their standardised value is set to 0)."""
 
     @classmethod
     def from_config(
-        cls, config: CostModelConfig, obs_size: int, k: int, a: int
+        cls, config: CostModelConfig, obs_size: int, k: int, a: int, task: str = ""
     ) -> CostModel:
+        """The model of `config` for a task (its name is needed with drop_invariant)."""
+        dropped = invariant_inputs(task) if config.drop_invariant else ()
         return cls(
-            obs_size, k, a, tuple(config.hidden), config.dropout_rate, config.drift
+            obs_size,
+            k,
+            a,
+            tuple(config.hidden),
+            config.dropout_rate,
+            config.drift,
+            dropped,
         )
 
     @property
@@ -236,7 +271,9 @@ class CostModel:
         ``b`` is zero unless ``drift``.
         """
         k, a = self.num_constraints, self.action_size
-        x = (obs - params["obs_mean"]) / params["obs_std"]
+        x = (jnp.asarray(obs) - params["obs_mean"]) / params["obs_std"]
+        if self.dropped_inputs:
+            x = x.at[..., list(self.dropped_inputs)].set(0.0)
         if dropout_key is None:
             out = self.net.apply({"params": params["net"]}, x, deterministic=True)
         else:

@@ -184,7 +184,7 @@ def train_and_evaluate(
     )
     env = collector.env
     model = CostModel.from_config(
-        config, env.observation_size, env.num_constraints, env.action_size
+        config, env.observation_size, env.num_constraints, env.action_size, env.task.name
     )
     k_data, k_eval, k_train = jax.random.split(jax.random.key(config.seed), 3)
 
@@ -266,7 +266,7 @@ def load_or_train(
     key = cache_key(env_name, preset, config, fingerprint)
     path = (Path(cache_dir) if cache_dir is not None else default_cache_dir()) / key
     model = CostModel.from_config(
-        config, env.observation_size, env.num_constraints, env.action_size
+        config, env.observation_size, env.num_constraints, env.action_size, env.task.name
     )
     expected = {
         "format_version": FORMAT_VERSION,
