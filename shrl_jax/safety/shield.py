@@ -10,9 +10,10 @@ action box (`envs_mjx.env.ACTION_BOUND`)::
 
 Where no action in the box is safe, as much of the unbounded correction as fits in the
 box is executed (`safety/box_infeasible` counts it); `safety.bounds=clip` is the paper's
-project-then-clip. The default cost model adds a drift term and wide-spawn data
-(`safety.cost_model.drift=false safety.cost_model.spawn=env` is the paper's). Why both
-defaults differ from the paper: README ("Quick start", "Cost models").
+project-then-clip. The default cost model adds a drift term, wide-spawn data and
+leaves Run's x out of its input (`safety.cost_model.drift=false
+safety.cost_model.spawn=env safety.cost_model.drop_invariant=false` is the paper's).
+Why these defaults differ from the paper: README ("Quick start", "Cost models").
 
 `make_shield(cfg, env)` gives an enabled shield for `safe_*` names (the cost model from
 `cost_training.load_or_train`'s cache, trained on first use) and a disabled one otherwise,
@@ -41,9 +42,12 @@ class SafetyConfig:
     threshold: float = 0.0
     """h: every predicted next constraint value must stay <= h (0: at the wall)."""
     cost_model: CostModelConfig = dataclasses.field(
-        default_factory=lambda: CostModelConfig(drift=True, spawn="wide")
+        default_factory=lambda: CostModelConfig(
+            drift=True, spawn="wide", drop_invariant=True
+        )
     )
-    """The task's cost model (cached per config). Default drift+wide spawn, see below."""
+    """The task's cost model (cached per config). Default drift, wide spawn and no
+    input along the Run corridor, see below."""
     cache_dir: str = ""
     """Cost-model cache folder ("": the default, see cost_model.default_cache_dir)."""
     bounds: str = "box"
