@@ -276,6 +276,14 @@ class TD3:
 
 
 # ---------------------------------------------------------------------------- the trainer
+def mean_actor_loss(losses: jax.Array, made: jax.Array) -> jax.Array:
+    """A step's actor loss: the mean of `losses` [n] over the updates where `made` [n]
+    is 1 (0 where none was made), so that it reads as one update's loss whatever
+    updates_per_step and policy_delay are (a sum would read a multiple of it)."""
+    made = made.astype(losses.dtype)
+    return jnp.sum(losses * made) / jnp.maximum(jnp.sum(made), 1.0)
+
+
 def warmup_iterations(loop: LoopConfig, cfg: TD3Config) -> int:
     """Trainer steps of uniform random actions before learning starts."""
     return math.ceil(cfg.warmup_steps / loop.num_envs)
@@ -325,8 +333,15 @@ def make_train(loop: LoopConfig, cfg: TD3Config, env, shield) -> Trainer:
     (`envs_mjx.wrappers.wrap_for_training`: truncation and fresh restarts), the transitions
     into the seed's replay buffer (bootstrapping from `info["final_obs"]` across a
     truncation, which is not terminal), and `updates_per_step` updates after warm-up.
-    safe_td3 executes and stores the shield's projection a*: TD3 learns off-policy, so
-    Q(s, a) must be fitted on the action that produced s'.
+
+    safe_td3 executes the shield's projection a* and stores the proposed action a, as
+    safe-HIRO's low level does: the shield is a fixed function of (s, c(s), a), so the
+    env behind it is an MDP in a, and the critic learns Q(s, a) of "propose a, then be
+    shielded". The target's pi'(s') + noise and the actor's pi(s) are proposals too,
+    so target, regression and actor loss all evaluate Q where the data has it. (Storing
+    a* would fit Q on shielded actions but evaluate it at unshielded ones, which the data
+    never contains; shielding those instead would need c(s') in the buffer and the
+    actor's gradient through the projection.)
     """
     venv = wrap_for_training(env)
     algo = TD3(cfg, env.observation_size, env.action_size)
@@ -363,11 +378,14 @@ def make_train(loop: LoopConfig, cfg: TD3Config, env, shield) -> Trainer:
             return (agent, key), m
 
         (agent, _), m = jax.lax.scan(one, (agent, key), jnp.arange(n_upd))
-        m = {
-            k: jnp.sum(v) if k in ("train/actor_updates", "loss/actor") else jnp.mean(v)
-            for k, v in m.items()
+        made = m["train/actor_updates"]
+        return agent, {
+            "loss/critic": jnp.mean(m["loss/critic"]),
+            "loss/actor": mean_actor_loss(m["loss/actor"], made),
+            "train/q_mean": jnp.mean(m["train/q_mean"]),
+            "train/actor_updates": jnp.sum(made),
+            "train/updates": jnp.ones((), jnp.float32),
         }
-        return agent, m
 
     def real_step(s: SeedState, t: jax.Array) -> tuple[SeedState, dict]:
         n_seeds = s.key.shape[0]
@@ -381,14 +399,14 @@ def make_train(loop: LoopConfig, cfg: TD3Config, env, shield) -> Trainer:
             lambda k: jax.vmap(algo.explore)(s.agent, obs, k),
             k_act,
         )
-        # SAFETY LAYER (safe_td3): execute and store the projection a*.
-        action, _, safety_m = shield.apply(obs, s.env.info["constraints"], proposed)
+        # SAFETY LAYER (safe_td3): execute the projection a*, store the proposal.
+        executed, _, safety_m = shield.apply(obs, s.env.info["constraints"], proposed)
         # ENV STEP. done = 1 on an episode's last step; obs is then the restart and
         # info["final_obs"] the true next observation.
-        nxt = step_envs(venv, s.env, action)
+        nxt = step_envs(venv, s.env, executed)
         terminal = nxt.done * (1.0 - nxt.info["truncation"])
         transition = Transition(
-            obs, action, nxt.reward, nxt.info["final_obs"], terminal
+            obs, proposed, nxt.reward, nxt.info["final_obs"], terminal
         )
         buffer = jax.vmap(replay.add)(s.buffer, transition)
         zero_m = {
@@ -396,6 +414,7 @@ def make_train(loop: LoopConfig, cfg: TD3Config, env, shield) -> Trainer:
             "loss/actor": 0.0,
             "train/q_mean": 0.0,
             "train/actor_updates": 0.0,
+            "train/updates": 0.0,
         }
         agent, learn_m = jax.lax.cond(
             t >= warmup,
