@@ -159,6 +159,100 @@ def test_relabel_ignores_the_steps_after_a_cut_window_ends():
     np.testing.assert_array_equal(g_short, g_pad)
 
 
+def test_disc_goals_map_the_unit_box_onto_the_disc_without_a_far_corner():
+    r = 0.6
+    u = jax.random.uniform(jax.random.key(0), (4096, 2), minval=-1, maxval=1)
+    g = hiro_goals.goal_from_action(u, "disc", r)
+    # Inside the disc, and a bijection: the inverse gives the action back.
+    assert float(jnp.max(jnp.linalg.norm(g, axis=-1))) <= r * (1 + 1e-6)
+    np.testing.assert_allclose(hiro_goals.action_from_goal(g, "disc", r), u, atol=1e-5)
+    # The box's boundary lands on the circle: the corner asks no farther than straight
+    # ahead (a box's corner is sqrt(2) farther, what drew box goals there).
+    edge = jnp.array([[1.0, 1.0], [1.0, 0.0], [-1.0, 0.3], [0.2, -1.0]])
+    np.testing.assert_allclose(
+        jnp.linalg.norm(hiro_goals.goal_from_action(edge, "disc", r), axis=-1), r,
+        rtol=1e-6,
+    )
+    np.testing.assert_allclose(
+        hiro_goals.goal_from_action(edge[1], "disc", r), [r, 0.0], atol=1e-7
+    )
+    np.testing.assert_array_equal(hiro_goals.goal_from_action(jnp.zeros(2), "disc", r), 0)
+    # Box goals: the action is the goal; projection clips per dim / scales onto the disc.
+    np.testing.assert_array_equal(hiro_goals.goal_from_action(u, "box", r), u)
+    far = jnp.array([[3.0, 4.0], [0.1, 0.0]])
+    np.testing.assert_allclose(
+        hiro_goals.project_goal(far, "disc", 0.5), [[0.3, 0.4], [0.1, 0.0]], atol=1e-7
+    )
+    np.testing.assert_allclose(
+        hiro_goals.project_goal(far, "box", 0.5), [[0.5, 0.5], [0.1, 0.0]]
+    )
+
+
+def test_polar_goals_put_straight_ahead_at_the_centre_and_the_corners_behind():
+    r = 0.6
+    u = jax.random.uniform(jax.random.key(0), (4096, 2), minval=-0.999, maxval=0.999)
+    g = hiro_goals.goal_from_action(u, "polar", r)
+    assert float(jnp.max(jnp.linalg.norm(g, axis=-1))) <= r * (1 + 1e-6)
+    np.testing.assert_allclose(hiro_goals.action_from_goal(g, "polar", r), u, atol=1e-5)
+    # The actor's tanh at 0 asks for half the radius straight ahead (+x); saturated,
+    # it asks for nothing (u_0 = -1) or for the full radius straight back (u_1 = +-1):
+    # no saturated action points across the corridor.
+    corners = jnp.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -0.3]])
+    np.testing.assert_allclose(
+        hiro_goals.goal_from_action(corners, "polar", r),
+        [[-r, 0.0], [-r, 0.0], [0.0, 0.0], [0.0, 0.0]],
+        atol=1e-6,
+    )
+    np.testing.assert_allclose(
+        hiro_goals.goal_from_action(jnp.array([[0.0, 0.0], [1.0, 0.0], [1.0, 0.5]]),
+                                    "polar", r),
+        [[r / 2, 0.0], [r, 0.0], [0.0, r]],
+        atol=1e-6,
+    )
+
+
+def test_relabel_keeps_disc_candidates_in_the_disc_and_still_recovers_the_goal():
+    n, c, rng = 256, 10, 0.3
+    batch, true_goal = _synthetic_windows(jax.random.key(0), n, c, 0.2)
+    wrong = jax.random.uniform(jax.random.key(1), (n, 2), minval=-rng, maxval=rng)
+    wrong = hiro_goals.project_goal(wrong, "disc", rng)
+    batch = batch._replace(goal=wrong)
+    goal, best = hiro_goals.relabel(
+        _known_low, batch, jax.random.key(2), rng, 10, 0.5, "disc"
+    )
+    assert float(jnp.max(jnp.linalg.norm(goal, axis=-1))) <= rng * (1 + 1e-6)
+    # The true goals lie within 0.2 per dim (inside the disc): the winner is nearer
+    # the true goal than the stored wrong one.
+    err = np.linalg.norm(np.asarray(goal - true_goal), axis=-1)
+    wrong_err = np.linalg.norm(np.asarray(wrong - true_goal), axis=-1)
+    assert np.all(err <= wrong_err + 1e-6)
+    assert np.mean(np.asarray(best) != 0) > 0.9
+
+
+@pytest.mark.parametrize("shape", ["disc", "polar"])
+def test_disc_high_level_acts_in_the_unit_box_and_its_goals_stay_in_the_disc(shape):
+    hiro = dataclasses.replace(CFG.hiro, goal_shape=shape, goal_range=0.4)
+    cfg = dataclasses.replace(CFG, hiro=hiro)
+    algo = make_train(cfg, EchoProbe(), shield=Shield.disabled(2)).algo
+    np.testing.assert_array_equal(algo.high.low, -1.0)
+    np.testing.assert_array_equal(algo.high.high, 1.0)
+    params = algo.high.init(jax.random.key(0)).actor
+    obs = jax.random.normal(jax.random.key(1), (512, 5))
+    g = algo.high_goal(params, obs)
+    assert float(jnp.max(jnp.linalg.norm(g, axis=-1))) <= 0.4 * (1 + 1e-6)
+    # The critic is trained on the action of a (relabelled) goal: that action again.
+    u = hiro_goals.action_from_goal(g, shape, 0.4)
+    np.testing.assert_allclose(u, algo.high.policy(params, obs), atol=1e-5)
+    # Saturate the actor's tanh: every output at the unit box's boundary.
+    big = jax.tree.map(lambda x: 1e3 * x, params)
+    g = algo.high_goal(big, obs)
+    radius = jnp.linalg.norm(g, axis=-1)
+    if shape == "disc":  # on the circle
+        np.testing.assert_allclose(radius, 0.4, rtol=1e-5)
+    else:  # on the circle or at zero
+        assert np.all(np.isclose(radius, 0.4, rtol=1e-5) | (radius < 1e-6))
+
+
 def test_add_masked_writes_only_the_masked_rows_in_order():
     state = replay.init(jnp.zeros(()), 5)
     state = replay.add_masked(
@@ -204,7 +298,12 @@ def test_td3_huber_critic_loss_is_mse_for_small_errors_and_linear_beyond():
 
 
 def test_validate_rejects_bad_hiro_configs():
-    for bad in (HIROConfig(c=0), HIROConfig(goal_range=0.0), HIROConfig(eta=-1.0)):
+    for bad in (
+        HIROConfig(c=0),
+        HIROConfig(goal_range=0.0),
+        HIROConfig(eta=-1.0),
+        HIROConfig(goal_shape="ball"),
+    ):
         with pytest.raises(ValueError, match="hiro"):
             validate(RunConfig(algo="hiro", hiro=bad))
     validate(RunConfig(algo="safe_hiro"))

@@ -43,7 +43,10 @@ from envs_mjx.wrappers import wrap_for_training
 from shrl_jax import replay
 from shrl_jax.algos.hiro_goals import (
     GOAL_DIMS,
+    GOAL_SHAPES,
     HighTransition,
+    action_from_goal,
+    goal_from_action,
     goal_transition,
     intrinsic_reward,
     low_observation,
@@ -83,7 +86,13 @@ class HIROConfig:
     c: int = 10
     """Env steps per high-level decision (the paper's k, HIRO's c)."""
     goal_range: float = 0.3
-    """Goal half-range per dim, in obs units (obs[0:2] = 0.1 x metres: 0.3 = 3 m)."""
+    """Goal half-range per dim (box) or radius (disc), in obs units (obs[0:2] = 0.1 x
+    metres: 0.3 = 3 m)."""
+    goal_shape: str = "box"
+    """The goal set: "box" (|g_i| <= goal_range, the high level's tanh actions scaled),
+    "disc" or "polar" (||g|| <= goal_range, from a unit-box action stretched radially
+    or read as radius and angle: `hiro_goals.goal_from_action`); README, "HIRO's
+    defaults"."""
     high_reward_scale: float = 0.1
     """Scale of the high level's window reward sum (HIRO's code: 0.1)."""
     low_reward_scale: float = 1.0
@@ -110,6 +119,11 @@ def validate(loop: LoopConfig, h: HIROConfig) -> None:
         raise ValueError(f"hiro.c must be at least 1, got {h.c}")
     if not h.goal_range > 0:
         raise ValueError(f"hiro.goal_range must be positive, got {h.goal_range}")
+    if h.goal_shape not in GOAL_SHAPES:
+        raise ValueError(
+            f"hiro.goal_shape must be one of {', '.join(GOAL_SHAPES)}, "
+            f"got {h.goal_shape!r}"
+        )
     if h.relabel_candidates < 2:
         raise ValueError(
             f"hiro.relabel_candidates must be at least 2, got {h.relabel_candidates}"
@@ -175,7 +189,11 @@ class HIRO(NamedTuple):
 
     def high_goal(self, params: dict, obs: jax.Array) -> jax.Array:
         """mu_hi(s), the deterministic high-level policy (a goal)."""
-        return self.high.policy(params, obs)
+        return self.goal(self.high.policy(params, obs))
+
+    def goal(self, action: jax.Array) -> jax.Array:
+        """The goal of a high-level action (the identity for box goals)."""
+        return goal_from_action(action, self.cfg.goal_shape, self.cfg.goal_range)
 
 
 def evaluation_policy(algo: HIRO, s: HIROState) -> Policy:
@@ -222,7 +240,10 @@ def make_train(loop: LoopConfig, h: HIROConfig, env, shield: Shield) -> Trainer:
     venv = wrap_for_training(env)
     low_obs_size = obs_size + (k if h.low_sees_xy else 0)
     low = TD3(h.low, low_obs_size, act_size)
-    high = TD3(h.high, obs_size, k, low=-h.goal_range, high=h.goal_range)
+    # Box goals: the high level acts within +-goal_range. Disc and polar goals: within
+    # the unit box, which `algo.goal` maps onto the disc (its critic sees that action).
+    bound = h.goal_range if h.goal_shape == "box" else 1.0
+    high = TD3(h.high, obs_size, k, low=-bound, high=bound)
     algo = HIRO(low=low, high=high, cfg=h)
     n_envs = loop.num_envs
     total = loop.iterations
@@ -248,7 +269,7 @@ def make_train(loop: LoopConfig, h: HIROConfig, env, shield: Shield) -> Trainer:
             length=jnp.zeros((), jnp.int32),
         )
         # The first goal of every env is drawn at reset (uniform: warm-up).
-        goal = high.random_action(k_goal, (n_envs,))
+        goal = algo.goal(high.random_action(k_goal, (n_envs,)))
         window = Window(
             obs=env_state.obs,
             goal=goal,
@@ -304,11 +325,13 @@ def make_train(loop: LoopConfig, h: HIROConfig, env, shield: Shield) -> Trainer:
                     h.goal_range,
                     h.relabel_candidates,
                     h.relabel_std,
+                    h.goal_shape,
                 )
             else:
                 goal, best = batch.goal, jnp.zeros(batch.goal.shape[:1], jnp.int32)
+            action = action_from_goal(goal, h.goal_shape, h.goal_range)
             tr = Transition(
-                batch.obs, goal, batch.reward, batch.next_obs, batch.terminal
+                batch.obs, action, batch.reward, batch.next_obs, batch.terminal
             )
             index = (t // c) * n_upd + j
             delayed = index % h.high.policy_delay == 0
@@ -381,6 +404,12 @@ def make_train(loop: LoopConfig, h: HIROConfig, env, shield: Shield) -> Trainer:
             count=jnp.where(ended, 0, count),
         )
         n_ended = jnp.sum(ended)
+        at_bound = (jnp.abs(new_goal) >= 0.99 * h.goal_range).astype(jnp.float32)
+        on_edge = (  # on the goal set's boundary: a box face, the disc's circle
+            jnp.max(at_bound, axis=-1)
+            if h.goal_shape == "box"
+            else jnp.linalg.norm(new_goal, axis=-1) >= 0.99 * h.goal_range
+        )
         metrics = {
             "hiro/goal_distance": -jnp.mean(r_low) / h.low_reward_scale,
             # The window reward at this step's rate: its mean over steps is the mean
@@ -388,6 +417,14 @@ def make_train(loop: LoopConfig, h: HIROConfig, env, shield: Shield) -> Trainer:
             "hiro/high_reward": h.high_reward_scale * c * jnp.mean(step_r),
             "hiro/windows": n_ended.astype(jnp.float32),
             "hiro/goal_norm": jnp.mean(jnp.linalg.norm(goal, axis=-1)),
+            # Per goal dim (x: along Run's corridor, y: across it), and the fresh goals
+            # with |g_i| within 1% of goal_range and on the goal set's boundary (summed
+            # over this step's windows: divide by hiro/windows for the fraction).
+            "hiro/goal_x": jnp.mean(goal[:, 0]),
+            "hiro/goal_y_abs": jnp.mean(jnp.abs(goal[:, 1])),
+            "hiro/new_goal_x_at_bound": jnp.sum(ended * at_bound[:, 0]),
+            "hiro/new_goal_y_at_bound": jnp.sum(ended * at_bound[:, 1]),
+            "hiro/new_goal_on_edge": jnp.sum(ended * on_edge),
             # How well the low level follows: cos(goal, this step's xy displacement).
             "hiro/goal_alignment": jnp.mean(
                 _cosine(goal, true_next[:, :k] - obs[:, :k])
@@ -419,11 +456,13 @@ def make_train(loop: LoopConfig, h: HIROConfig, env, shield: Shield) -> Trainer:
         # info["final_obs"] the true next observation.
         nxt = step_envs(venv, s.env, executed)
         # The high level's next goals, used where a window ends (incl. at a restart).
-        new_goal = jax.lax.cond(
-            t < warm_high,
-            lambda kk: jax.vmap(lambda q: high.random_action(q, (n_envs,)))(kk),
-            lambda kk: jax.vmap(high.explore)(s.high, nxt.obs, kk),
-            k_goal,
+        new_goal = algo.goal(
+            jax.lax.cond(
+                t < warm_high,
+                lambda kk: jax.vmap(lambda q: high.random_action(q, (n_envs,)))(kk),
+                lambda kk: jax.vmap(high.explore)(s.high, nxt.obs, kk),
+                k_goal,
+            )
         )
         low_buffer, high_buffer, goal, window, hiro_m = jax.vmap(record)(
             s, raw, correction, nxt, new_goal
