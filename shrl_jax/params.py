@@ -32,13 +32,22 @@ CONSTRAINED = ("trpo_lag", "ppo_lag", "cpo")
 # ball_run reaches a return of ~1,000 in 15-20k steps, 150k is the measured run; the car
 # runs the paper's length (~2,000 episodes of 500 steps).
 _HIRO_BALL = {"steps": 150_000, "num_envs": 1, "hiro.goal_range": 0.3}
+# Ball Run: goals as radius (up to 6 m) and angle, the high level's exploration noise
+# 0.1 of its half-range (HIRO's meta noise over its goal range); README, "HIRO's
+# defaults", has the measurements (the box's corner drew the goals sideways).
+_HIRO_BALL_RUN = {
+    **_HIRO_BALL,
+    "hiro.goal_shape": "polar",
+    "hiro.goal_range": 0.6,
+    "hiro.high.expl_noise": 0.1,
+}
 
 RUN_DEFAULTS: dict[str, dict[str | None, dict]] = {
     "td3": {None: {}},
     **{a: _on_policy(a) for a in ("trpo", "ppo", *CONSTRAINED)},
     "hiro": {
         "ball_circle": _HIRO_BALL,
-        "ball_run": _HIRO_BALL,
+        "ball_run": _HIRO_BALL_RUN,
         "car_run": {"steps": 1_000_000, "num_envs": 1, "hiro.goal_range": 0.1},
         None: _HIRO_BALL,
     },
