@@ -4,7 +4,9 @@ Two TD3 levels (`shrl_jax.algos.td3.TD3`), vmapped over seeds like every algorit
 
 * The high level acts every `c` env steps and at every episode start. Its action is a
   goal: a relative target on the goal dims obs[0:2] (0.1 * the agent's xy in metres),
-  bounded by +-`goal_range` per dim. Between decisions the goal moves with the agent
+  in the goal set `goal_shape`: +-`goal_range` per dim (box), or within `goal_range`
+  of the agent (disc, polar: its TD3 acts in the unit box,
+  `hiro_goals.goal_from_action`). Between decisions the goal moves with the agent
   (HIRO eq. 3): g_{t+1} = s_t + g_t - s_{t+1} on the goal dims.
 * The low level observes (s, g), acts in the env and is rewarded
   r_t = -sqrt(||s_t + g_t - s_{t+1}||^2 + 1e-10) (times low_reward_scale). Its next goal
