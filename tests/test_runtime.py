@@ -95,10 +95,13 @@ def test_batched_physics_step_has_no_lapack_call():
     jaxlib's LAPACK kernels, whose batch split over the thread pool wedges."""
     assert _runtime.use_native_linalg()
     env = envs_mjx.make("car_run", backend="mjx")
-    states = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), 8))
-    text = jax.jit(jax.vmap(env.step)).lower(states, jnp.zeros((8, 2))).as_text()
+    # Traced only (shapes, no execution): an eager vmapped MJX reset dispatches op by op
+    # and took minutes.
+    states = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.key(0), 8))
+    actions = jax.ShapeDtypeStruct((8, 2), jnp.float32)
+    text = jax.jit(jax.vmap(env.step)).lower(states, actions).as_text()
     assert "lapack" not in text and "cholesky" in jax.make_jaxpr(jax.vmap(env.step))(
-        states, jnp.zeros((8, 2))).pretty_print()
+        states, actions).pretty_print()
 
 
 def _devices(env_extra: dict) -> int:
