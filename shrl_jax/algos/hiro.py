@@ -311,13 +311,12 @@ def make_train(loop: LoopConfig, h: HIROConfig, env, shield: Shield) -> Trainer:
             index = t * n_upd + j
             delayed = index % h.low.policy_delay == 0
             agent, m = low.update(agent, batch, k_update, delayed)
-            m["delayed"] = delayed
             return (agent, key), m
 
         (agent, _), m = jax.lax.scan(one, (agent, key), jnp.arange(n_upd))
         return agent, {
             "loss/critic_low": jnp.mean(m["loss/critic"]),
-            "loss/actor_low": mean_actor_loss(m["loss/actor"], m["delayed"]),
+            "loss/actor_low": mean_actor_loss(m["loss/actor"], m["train/actor_updated"]),
             "train/q_low": jnp.mean(m["train/q_mean"]),
             "train/updates_low": jnp.ones((), jnp.float32),
         }
@@ -349,7 +348,6 @@ def make_train(loop: LoopConfig, h: HIROConfig, env, shield: Shield) -> Trainer:
             index = (t // c) * n_upd + j
             delayed = index % h.high.policy_delay == 0
             agent, m = high.update(agent, tr, k_update, delayed)
-            m["delayed"] = delayed
             m["relabel_original"] = jnp.mean(best == 0)
             m["relabel_diff"] = jnp.mean(best == 1)
             return (agent, key), m
@@ -357,7 +355,7 @@ def make_train(loop: LoopConfig, h: HIROConfig, env, shield: Shield) -> Trainer:
         (agent, _), m = jax.lax.scan(one, (agent, key), jnp.arange(n_upd))
         return agent, {
             "loss/critic_high": jnp.mean(m["loss/critic"]),
-            "loss/actor_high": mean_actor_loss(m["loss/actor"], m["delayed"]),
+            "loss/actor_high": mean_actor_loss(m["loss/actor"], m["train/actor_updated"]),
             "train/q_high": jnp.mean(m["train/q_mean"]),
             "train/updates_high": jnp.ones((), jnp.float32),
             "hiro/relabel_original_high": jnp.mean(m["relabel_original"]),

@@ -271,6 +271,8 @@ class TD3:
             "loss/critic": c_loss,
             "loss/actor": a_loss,
             "train/q_mean": jnp.mean(q1),
+            # 1 where this update moved the actor (`mean_actor_loss` averages over them)
+            "train/actor_updated": jnp.asarray(update_actor, jnp.float32),
         }
         return state, metrics
 
@@ -372,13 +374,10 @@ def make_train(loop: LoopConfig, cfg: TD3Config, env, shield) -> Trainer:
             agent, m = algo.update(
                 agent, batch, k_update, index % cfg.policy_delay == 0
             )
-            m["train/actor_updates"] = (index % cfg.policy_delay == 0).astype(
-                jnp.float32
-            )
             return (agent, key), m
 
         (agent, _), m = jax.lax.scan(one, (agent, key), jnp.arange(n_upd))
-        made = m["train/actor_updates"]
+        made = m["train/actor_updated"]
         return agent, {
             "loss/critic": jnp.mean(m["loss/critic"]),
             "loss/actor": mean_actor_loss(m["loss/actor"], made),
