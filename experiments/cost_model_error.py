@@ -107,8 +107,7 @@ def load_entry_model(path: Path, env):
     fields = {f.name for f in dataclasses.fields(CostModelConfig)}
     config = CostModelConfig(**{k: tuple(v) if k == "hidden" else v
                                 for k, v in meta["config"].items() if k in fields})
-    model = CostModel.from_config(config, env.observation_size, env.num_constraints,
-                                  env.action_size, env.task.name)
+    model = CostModel.for_env(config, env)
     params, _ = load_entry(path, {}, model.init(jax.random.key(0)))
     return model, params, config
 

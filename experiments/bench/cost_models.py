@@ -56,9 +56,7 @@ def bench(name: str, preset: str, config) -> dict:
 
     collector = cost_data.collector_for(name, preset, config.num_envs, config.chunk_steps)
     env = collector.env
-    model = cost_model.CostModel.from_config(
-        config, env.observation_size, env.num_constraints, env.action_size, env.task.name
-    )
+    model = cost_model.CostModel.for_env(config, env)
     k_data, k_train = jax.random.split(jax.random.key(config.seed))
     t0 = time.perf_counter()
     data = collector.sample(k_data, config.samples)

@@ -248,6 +248,12 @@ class CostModel:
             dropped,
         )
 
+    @classmethod
+    def for_env(cls, config: CostModelConfig, env) -> CostModel:
+        """`from_config` with a task env's sizes and task name (`envs_mjx.make`'s env)."""
+        return cls.from_config(config, env.observation_size, env.num_constraints,
+                               env.action_size, env.task.name)
+
     @property
     def net(self) -> CostNet:
         k, a = self.num_constraints, self.action_size

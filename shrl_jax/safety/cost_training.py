@@ -183,9 +183,7 @@ def train_and_evaluate(
         env_name, preset, config.num_envs, config.chunk_steps, config.spawn
     )
     env = collector.env
-    model = CostModel.from_config(
-        config, env.observation_size, env.num_constraints, env.action_size, env.task.name
-    )
+    model = CostModel.for_env(config, env)
     k_data, k_eval, k_train = jax.random.split(jax.random.key(config.seed), 3)
 
     log(f"collecting {config.samples:,} + {config.eval_samples:,} transitions ...")
@@ -265,9 +263,7 @@ def load_or_train(
     fingerprint = env_fingerprint(env)
     key = cache_key(env_name, preset, config, fingerprint)
     path = (Path(cache_dir) if cache_dir is not None else default_cache_dir()) / key
-    model = CostModel.from_config(
-        config, env.observation_size, env.num_constraints, env.action_size, env.task.name
-    )
+    model = CostModel.for_env(config, env)
     expected = {
         "format_version": FORMAT_VERSION,
         "key": key,
