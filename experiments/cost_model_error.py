@@ -114,6 +114,8 @@ def load_entry_model(path: Path, env):
 
 def measure(out: Path, data: dict, drop_invariant: str, entry: str = "") -> dict:
     """The figures of one cost model on the logged transitions (see the module doc)."""
+    import jax
+
     import envs_mjx
     from shrl_jax.run_files import read_config
     from shrl_jax.safety.cost_model import Transition
@@ -134,14 +136,15 @@ def measure(out: Path, data: dict, drop_invariant: str, entry: str = "") -> dict
         where = trained.report["cache"]["path"]
     tr = Transition(data["obs"], data["action"], data["c"], data["c_next"], None, None)
     report = evaluate(model, params, tr, config.near_boundary)
-    g, b = model.apply(params, data["obs"])
-    pred = data["c"] + np.asarray(b) + np.einsum("nka,na->nk", np.asarray(g), data["action"])
+    predict = jax.jit(jax.vmap(model.predict_cost, in_axes=(None, 0, 0, 0)))
+    pred = np.asarray(predict(params, data["obs"], data["c"], data["action"]))
     err = np.abs(pred - data["c_next"]).max(axis=-1)  # the worse of the constraints
     near = np.abs(data["c"]).min(axis=-1) < config.near_boundary
     free = 1 if env.task.name == "circle" else 0
     # obs[0:2] = 0.1 xy on both agents; velocity: 0.2 v (ball) or v (car) in obs[2:4]
     along = 10.0 * np.abs(data["obs"][:, free])
-    speed = np.linalg.norm(data["obs"][:, 2:4], axis=-1) / (0.2 if "ball" in cfg.env else 1.0)
+    speed = np.linalg.norm(data["obs"][:, 2:4], axis=-1) / (
+        0.2 if env.agent.name == "ball" else 1.0)
 
     def binned(values, bins):
         out = []
