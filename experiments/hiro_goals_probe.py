@@ -29,19 +29,24 @@ ANGLES = (-60, -40, -20, 0, 20, 40, 60)
 
 def main(argv: list[str]) -> int:
     opts = parse_overrides(argv, DEFAULTS, DOCS)
+    # A copy: the run may still be writing checkpoints.
+    with tempfile.TemporaryDirectory() as tmpdir:
+        tmp = Path(tmpdir) / "run"
+        shutil.copytree(opts["out"], tmp, ignore=shutil.ignore_patterns("tensorboard"))
+        return _probe(opts, tmp)
+
+
+def _probe(opts: dict, tmp: Path) -> int:
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    from shrl_jax.algos.hiro_goals import action_from_goal, goal_transition
+    from shrl_jax.algos.hiro import evaluation_policy
+    from shrl_jax.algos.hiro_goals import action_from_goal
     from shrl_jax.evaluation import evaluate
-    from shrl_jax.loop import Policy
     from shrl_jax.run_files import read_config
     from shrl_jax.runner import Run
 
-    # A copy: the run may still be writing checkpoints.
-    tmp = Path(tempfile.mkdtemp()) / "run"
-    shutil.copytree(opts["out"], tmp, ignore=shutil.ignore_patterns("tensorboard"))
     cfg = read_config(tmp)
     run = Run(cfg, tmp, log=lambda *a: None)
     states, t = run.load_latest()
@@ -73,15 +78,11 @@ def main(argv: list[str]) -> int:
         ]
 
         def policy(const=None, straight=False, s=s):
-            def act(carry, o):
-                goal, prev, k = carry
+            def decide(o):
                 new = algo.high_goal(s.high.actor, o) if const is None else jnp.array(const)
-                if straight:
-                    new = jnp.stack([jnp.linalg.norm(new), 0.0])
-                goal = jnp.where(k % h.c == 0, new, goal_transition(prev, goal, o))
-                return algo.low_action(s.low.actor, o, goal), (goal, o, k + 1)
+                return jnp.stack([jnp.linalg.norm(new), 0.0]) if straight else new
 
-            return Policy(lambda o: (jnp.zeros(2), o, jnp.zeros((), jnp.int32)), act)
+            return evaluation_policy(algo, s, decide)
 
         rows = [("policy", policy()), ("policy turned straight", policy(straight=True))]
         rows += [(f"constant ({x:.2f}, {y:.2f})", policy(const=(x, y))) for x, y in consts]

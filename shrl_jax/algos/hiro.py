@@ -207,21 +207,20 @@ class HIRO(NamedTuple):
         return goal_from_action(action, self.cfg.goal_shape, self.cfg.goal_range)
 
 
-def evaluation_policy(algo: HIRO, s: HIROState) -> Policy:
+def evaluation_policy(algo: HIRO, s: HIROState, decide=None) -> Policy:
     """HIRO acting deterministically in one env: a goal mu_hi(s) at the first step and
-    every c steps after, moved by the goal transition in between, and mu_lo(s, g)."""
+    every c steps after, moved by the goal transition in between, and mu_lo(s, g).
+    `decide(obs) -> goal` replaces mu_hi (probes: fixed goals, goals turned straight)."""
     c = algo.cfg.c
+    if decide is None:
+        decide = lambda obs: algo.high_goal(s.high.actor, obs)
 
     def init(obs):
         return jnp.zeros(GOAL_DIMS), obs, jnp.zeros((), jnp.int32)
 
     def act(carry, obs):
         goal, prev_obs, t = carry
-        goal = jnp.where(
-            t % c == 0,
-            algo.high_goal(s.high.actor, obs),
-            goal_transition(prev_obs, goal, obs),
-        )
+        goal = jnp.where(t % c == 0, decide(obs), goal_transition(prev_obs, goal, obs))
         return algo.low_action(s.low.actor, obs, goal), (goal, obs, t + 1)
 
     return Policy(init, act)
