@@ -193,7 +193,7 @@ def evaluate_run(out: Path, episodes: int, seed: int, eval_seed: int, video: boo
 
 
 def main(argv: list[str]) -> int:
-    opts = parse_overrides(argv, DEFAULTS, DOCS)
+    opts = parse_overrides(argv, DEFAULTS, DOCS, {"video_format": VIDEO_FORMATS})
     out = Path(opts["out"])
     if not opts["out"]:
         return _fail("out= is required: the run directory to evaluate")
@@ -202,9 +202,6 @@ def main(argv: list[str]) -> int:
     for key in ("episodes", "width", "height"):
         if opts[key] < 1:
             return _fail(f"{key} must be at least 1, got {opts[key]}")
-    if opts["video_format"] not in VIDEO_FORMATS:
-        return _fail(f"unknown video_format {opts['video_format']!r}; valid: "
-                     f"{', '.join(VIDEO_FORMATS)}")
     try:
         report = evaluate_run(out, opts["episodes"], opts["seed"], opts["eval_seed"],
                               opts["video"], opts["width"], opts["height"],
