@@ -120,11 +120,12 @@ def test_wall_hits_rebound_spread():
     1/60 s substep) / (one substep's travel): the ratio spreads over hits of similar speed."""
     d = _load("ball_circle_wall_hits")
     assert d["pos"].shape == (48, 61, 3) and d["actions"].shape == (48, 60, 2)
+    from experiments.fidelity import rebound_ratios
+
     x = d["pos"][..., 0]
     k = np.argmax(x, axis=1)
     assert np.all(x.max(axis=1) > 11.2) and np.all(k + 2 < x.shape[1])
-    i = np.arange(len(x))
-    ratio = (x[i, k + 1] - x[i, k + 2]) / (x[i, k - 1] - x[i, k - 2])
+    ratio = rebound_ratios(d["pos"])
     assert ratio.min() < 0.1 and ratio.max() > 0.75
     assert 0.3 < ratio.mean() < 0.45
 
