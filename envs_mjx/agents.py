@@ -16,10 +16,18 @@ import jax.numpy as jnp
 GRAVITY = 9.81
 
 
+def _cross(a, b, xp=jnp):
+    """a x b over the last axis, written out: numpy's np.cross costs more in axis
+    bookkeeping than in arithmetic on the host backend's small batches."""
+    a0, a1, a2 = a[..., 0:1], a[..., 1:2], a[..., 2:3]
+    b0, b1, b2 = b[..., 0:1], b[..., 1:2], b[..., 2:3]
+    return xp.concatenate([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def _quat_rotate(quat, vec, xp=jnp):
     """Rotates vec by the unit quaternion (w, x, y, z); both may carry leading batch axes."""
     w, u = quat[..., 0:1], quat[..., 1:4]
-    return vec + 2.0 * xp.cross(u, xp.cross(u, vec) + w * vec)
+    return vec + 2.0 * _cross(u, _cross(u, vec, xp) + w * vec, xp)
 
 
 def _yaw(quat: jax.Array) -> jax.Array:

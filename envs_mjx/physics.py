@@ -3,7 +3,7 @@
 - `mjx`: MuJoCo MJX, the model traced into XLA. The backend for accelerators, and the one
   that can vmap over models (fidelity calibration).
 - `mujoco`: MuJoCo C through `mujoco.batch` (many simulations of one model on a thread
-  pool), called from the jitted program with `jax.pure_callback`. On a CPU, XLA's MJX pays
+  pool), called from the jitted program as a host callback (`host_call`). On a CPU, XLA's MJX pays
   for every contact the model could make on every step and for dense solver rows, while
   MuJoCo C handles only the contacts that exist; this backend runs the same model at
   MuJoCo C's speed per core. The default wherever JAX runs on the CPU.
@@ -15,6 +15,7 @@ object with `qpos` and `qvel`, so the env above them does not know which one run
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import threading
 from typing import Any
@@ -25,6 +26,11 @@ import mujoco
 import numpy as np
 from flax import struct
 from mujoco import batch as mj_batch
+
+from jax._src import callback as _jax_callback
+from jax._src import core as _jax_core
+from jax._src.interpreters import batching
+from jax.interpreters import mlir
 
 from envs_mjx._mjx import mjx
 
@@ -75,6 +81,95 @@ class MjxPhysics:
 
         data, _ = jax.lax.scan(substep, data, None, length=self.n_substeps)
         return data
+
+
+# ------------------------------------------------------------------- the host callback
+# `jax.pure_callback` first copies every argument into a jax.Array on the CPU device
+# (`device_put`, then the callee's np.asarray), tens of microseconds per argument; for the
+# 7 arrays of a physics step that overhead was most of a small batch's env step. This
+# primitive lowers to the same XLA host callback and hands the callee the numpy views of
+# XLA's buffers. It uses jax's private lowering helpers (jax is pinned, pyproject.toml);
+# `tests/test_envs.py` checks it against `jax.pure_callback`.
+_host_call_p = _jax_core.Primitive("shrl_host_call")
+_host_call_p.multiple_results = True
+
+
+def _host_call_abstract(*args, fn, results):
+    del args, fn
+    return [_jax_core.ShapedArray(r.shape, r.dtype) for r in results]
+
+
+def _host_call_impl(*args, fn, results):
+    return _call_host(fn, results, *(np.asarray(a) for a in args))
+
+
+def _call_host(fn, results, *args):
+    out = jax.tree.leaves(fn(*args))
+    return [np.asarray(o, r.dtype).reshape(r.shape) for o, r in zip(out, results)]
+
+
+def _host_call_lowering(ctx, *args, fn, results):
+    sharding = _jax_callback._callback_op_sharding(
+        ctx.module_context.axis_context, None, ctx.avals_out
+    )
+    out, _, _ = _jax_callback.emit_python_callback(
+        ctx,
+        lambda *a: tuple(_call_host(fn, results, *a)),
+        None,
+        list(args),
+        ctx.avals_in,
+        ctx.avals_out,
+        has_side_effect=False,
+        returns_token=False,
+        sharding=sharding,
+    )
+    return out
+
+
+def _host_call_batching(args, dims, *, fn, results):
+    """vmap: every argument gets the batch axis in front (broadcast where it has none),
+    and so does every result; `fn` must accept leading batch axes (as pure_callback's
+    vmap_method="broadcast_all")."""
+    size = next(a.shape[d] for a, d in zip(args, dims) if d is not None)
+    moved = [
+        jnp.broadcast_to(a, (size,) + a.shape)
+        if d is None
+        else jnp.moveaxis(a, d, 0)
+        for a, d in zip(args, dims)
+    ]
+    batched = tuple(jax.ShapeDtypeStruct((size,) + r.shape, r.dtype) for r in results)
+    out = _host_call_p.bind(*moved, fn=fn, results=batched)
+    return out, [0] * len(out)
+
+
+_host_call_p.def_abstract_eval(_host_call_abstract)
+_host_call_p.def_impl(_host_call_impl)
+mlir.register_lowering(_host_call_p, _host_call_lowering, cacheable=False)
+batching.primitive_batchers[_host_call_p] = _host_call_batching
+
+
+@dataclasses.dataclass(frozen=True)
+class _Flat:
+    """The callee on flat arguments (a hashable primitive parameter, as jit needs)."""
+
+    fn: Any
+    in_tree: Any
+
+    def __call__(self, *flat):
+        return self.fn(*jax.tree.unflatten(self.in_tree, flat))
+
+
+def host_call(fn, result_shapes, *args):
+    """`jax.pure_callback(fn, result_shapes, *args, vmap_method="broadcast_all")` without
+    its per-argument copies: `fn` gets the pytrees `args` with numpy leaves and returns a
+    pytree shaped like `result_shapes` (jax.ShapeDtypeStruct leaves)."""
+    flat, in_tree = jax.tree.flatten(args)
+    leaves, out_tree = jax.tree.flatten(result_shapes)
+    results = tuple(jax.ShapeDtypeStruct(r.shape, r.dtype) for r in leaves)
+    out = _host_call_p.bind(
+        *(jnp.asarray(a) for a in flat), fn=_Flat(fn, in_tree), results=results
+    )
+    return jax.tree.unflatten(out_tree, out)
 
 
 @struct.dataclass
@@ -156,38 +251,45 @@ class MujocoPhysics:
     def step(self, state: MujocoState, action: jax.Array, model=None, active=None):
         """`active` (bool, per simulation): only those are stepped, the others come back
         as they were (a restart under vmap, whose result is kept only where an episode
-        ended, costs no physics elsewhere)."""
+        ended, costs no physics elsewhere).
+
+        The controls and the first substep's wrench are computed here, in the jitted
+        program (one fused kernel instead of dozens of small numpy calls on the host);
+        the host computes the wrench of any later substep from the state it reached."""
         _no_models(model)
         active = jnp.ones((), bool) if active is None else jnp.asarray(active, bool)
+        action = action.astype(jnp.float32)
+        controls = self.agent.controls(action)
+        wrench = self.agent.wrench(state.qpos, state.qvel, action)
         shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, jnp.float32), state)
-        return jax.pure_callback(
-            self._host_step, shapes, state, action.astype(jnp.float32), active,
-            vmap_method="broadcast_all",
-        )
+        return host_call(self._host_step, shapes, state, action, controls, wrench, active)
 
-    def _host_step(self, state: MujocoState, action: np.ndarray, active) -> MujocoState:
+    def _host_step(self, state: MujocoState, action, controls, wrench, active) -> MujocoState:
         """Steps the active simulations of the (possibly nested) batch on the host."""
         lead = state.time.shape
         nsim = int(np.prod(lead, dtype=np.int64))
-        ids = np.flatnonzero(np.broadcast_to(np.asarray(active), lead))
-        if ids.size == 0:
-            return jax.tree.map(lambda x: np.asarray(x, np.float32), state)
-        action = np.asarray(action, np.float64).reshape(nsim, -1)
-        every = ids.size == nsim
+        active = np.asarray(active)
+        every = bool(active.all())
+        ids = None if every else np.flatnonzero(np.broadcast_to(active, lead))
+        if ids is not None and ids.size == 0:
+            return state
         batch, views = self._pool.acquire(nsim)
         try:
             for name in _CARRIED:
-                views[name][:] = np.asarray(getattr(state, name)).reshape(views[name].shape)
-            views["time"][:] = np.asarray(state.time).reshape(nsim)
-            views["ctrl"][:] = self.agent.controls(action, np)
+                views[name][:] = getattr(state, name).reshape(views[name].shape)
+            views["time"][:] = state.time.reshape(nsim)
+            views["ctrl"][:] = controls.reshape(views["ctrl"].shape)
             warnings = batch.warning[:, mujoco.mjtWarning.mjWARN_BADQACC, 1].copy()
             failed = np.zeros(nsim, bool)
-            for _ in range(self.n_substeps):
-                views["xfrc_applied"][:, self._body_id] = self.agent.wrench(
-                    views["qpos"], views["qvel"], action, np
-                )
+            wrench = wrench.reshape(nsim, -1)
+            for substep in range(self.n_substeps):
+                if substep:
+                    wrench = self.agent.wrench(
+                        views["qpos"], views["qvel"], action.reshape(nsim, -1), np
+                    )
+                views["xfrc_applied"][:, self._body_id] = wrench
                 try:
-                    batch.step(None if every else ids)
+                    batch.step(ids)
                 except mj_batch.SimulationError as error:  # the others ran on
                     failed[error.ids] = True
             unstable = failed | (batch.warning[:, mujoco.mjtWarning.mjWARN_BADQACC, 1] != warnings)

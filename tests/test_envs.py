@@ -308,3 +308,48 @@ def test_restarts_under_an_outer_vmap_equal_single_runs(backend):
     for i in range(2):
         alone_obs, _ = jax.jit(run)(keys[i])
         np.testing.assert_allclose(np.asarray(obs[i]), np.asarray(alone_obs), atol=1e-5)
+
+
+def test_host_call_equals_pure_callback():
+    """The physics backend's host callback (no per-argument device copies) gives what
+    jax.pure_callback with vmap_method="broadcast_all" gives: pytrees in and out, under
+    jit and nested vmaps, with an unbatched argument broadcast to the batch."""
+    from envs_mjx.physics import host_call
+
+    def host(tree, scale):
+        a, (b,) = tree["a"], tree["b"]
+        return {"sum": a + b[..., :1] * scale[..., None], "prod": (a * b[..., :1]).sum(-1)}
+
+    def shapes(a):
+        return {
+            "prod": jax.ShapeDtypeStruct(a.shape[:-1], jnp.float32),
+            "sum": jax.ShapeDtypeStruct(a.shape, jnp.float32),
+        }
+
+    def numpy_host(tree, scale):  # ours hands over numpy arrays, no jax.Array copies
+        assert all(isinstance(x, np.ndarray) for x in jax.tree.leaves((tree, scale)))
+        return host(tree, scale)
+
+    def ours(a, b, scale):
+        return host_call(numpy_host, shapes(a), {"a": a, "b": (b,)}, scale)
+
+    def theirs(a, b, scale):
+        return jax.pure_callback(
+            host, shapes(a), {"a": a, "b": (b,)}, scale, vmap_method="broadcast_all"
+        )
+
+    k1, k2 = jax.random.split(jax.random.key(0))
+    a = jax.random.normal(k1, (4, 3, 5))
+    b = jax.random.normal(k2, (4, 3, 2))
+    scale = jnp.float32(2.5)
+    for f in (ours, theirs):
+        assert jax.tree.map(jnp.shape, jax.jit(f)(a[0, 0], b[0, 0], scale)) == {
+            "prod": (), "sum": (5,)}
+    inner = lambda f: jax.vmap(f, in_axes=(0, 0, None))
+    outer = lambda f: jax.jit(jax.vmap(inner(f), in_axes=(0, 0, None)))
+    got, want = outer(ours)(a, b, scale), outer(theirs)(a, b, scale)
+    for key in ("sum", "prod"):
+        np.testing.assert_array_equal(np.asarray(got[key]), np.asarray(want[key]))
+    np.testing.assert_allclose(
+        np.asarray(got["sum"]), np.asarray(a + b[..., :1] * 2.5), rtol=1e-6
+    )
