@@ -200,11 +200,15 @@ def make_loop(
 ) -> Trainer:
     """The `Trainer` around an algorithm's `init` and `real_step` (see the module doc).
 
-    `step` is a no-op once t >= total_iterations, so the last chunk keeps the shape of
-    the others; its metrics are then zeros (episode/done 0: no rows are written).
+    Where the chunks do not divide the run (`total_iterations` is not a multiple of
+    `loop.chunk_iterations`), `step` is a no-op once t >= total_iterations, so the last
+    chunk keeps the shape of the others; its metrics are then zeros (episode/done 0: no
+    rows are written). Where they divide it, no chunk reaches past the run and the step
+    is real_step itself: that guard's cond, whose no-op branch passes the whole state
+    through, made XLA copy every parameter and optimiser array on every step.
     """
 
-    def step(states, t: jax.Array):
+    def guarded_step(states, t: jax.Array):
         # The no-op branch needs the metrics' shapes. Tracing real_step once to a jaxpr
         # and replaying that jaxpr in the taken branch costs one Python trace instead
         # of two (eval_shape + cond each traced the whole step: ~half of a chunk's
@@ -221,6 +225,8 @@ def make_loop(
             return states, zeros
 
         return jax.lax.cond(t < total_iterations, run, skip, states, t)
+
+    step = guarded_step if total_iterations % loop.chunk_iterations else real_step
 
     def chunk(states, t0: jax.Array):
         ts = t0 + jnp.arange(loop.chunk_iterations, dtype=jnp.int32)

@@ -245,19 +245,32 @@ def _data(x):
     return jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x
 
 
-def test_chunks_past_the_end_are_no_ops(tiny):
-    trainer, init = tiny
-    state = init(seed_keys(TINY))
-    chunk = jax.jit(trainer.chunk)
-    for t0 in range(0, TINY.iterations, TINY.chunk_iterations):
+def test_chunks_past_the_end_are_no_ops():
+    """Where the chunks do not divide the run (24 steps in chunks of 10), the last chunk's
+    steps past the end change nothing and report no episodes: it ends where stepping to
+    the end ends, and a chunk wholly past the end is a no-op."""
+    cfg = dataclasses.replace(TINY, chunk_steps=20)
+    assert cfg.iterations % cfg.chunk_iterations
+    trainer = make_train(cfg, make_env(cfg))
+    state = jax.jit(jax.vmap(trainer.init))(seed_keys(cfg))
+    chunk, step = jax.jit(trainer.chunk), jax.jit(trainer.step)
+    last = cfg.iterations - cfg.iterations % cfg.chunk_iterations
+    for t0 in range(0, last, cfg.chunk_iterations):
         state, _ = chunk(state, jnp.int32(t0))
-    after, metrics = chunk(state, jnp.int32(TINY.iterations))
+    stepped = state
+    for t in range(last, cfg.iterations):
+        stepped, _ = step(stepped, jnp.int32(t))
+    state, metrics = chunk(state, jnp.int32(last))
+    assert float(np.asarray(metrics["episode/done"])[:, cfg.iterations - last :].sum()) == 0
+    after, metrics = chunk(state, jnp.int32(cfg.iterations))
     assert float(np.asarray(metrics["episode/done"]).sum()) == 0.0
-    for a, b in zip(
+    for a, b, c in zip(
         jax.tree.leaves(jax.tree.map(_data, after)),
         jax.tree.leaves(jax.tree.map(_data, state)),
+        jax.tree.leaves(jax.tree.map(_data, stepped)),
     ):
         np.testing.assert_array_equal(a, b)
+        np.testing.assert_allclose(a, c, rtol=1e-6, atol=1e-6)
 
 
 def test_no_key_reuse(tiny):
