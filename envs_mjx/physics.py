@@ -25,12 +25,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from mujoco import batch as mj_batch
-
 from jax._src import callback as _jax_callback
 from jax._src import core as _jax_core
 from jax._src.interpreters import batching
 from jax.interpreters import mlir
+from mujoco import batch as mj_batch
 
 from envs_mjx._mjx import mjx
 
