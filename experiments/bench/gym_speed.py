@@ -119,7 +119,7 @@ def main(argv: list[str]) -> int:
     def scan_row(n: int) -> None:
         """The same batch stepped inside one jitted program, without the host in the loop."""
         if cfg["scan"] and cfg["preset"] == "bsg14":
-            rates = scan_worker(cfg["env"], n, 100, cfg["repeats"])["rates"]
+            rates = scan_worker(cfg["env"], "auto", n, 100, cfg["repeats"])["rates"]
             row("jitted scan, 100 steps a call (bench.envs)", n,
                 {**summarize(rates, [False] * len(rates)), "checked": False})
 
