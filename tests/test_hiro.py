@@ -160,13 +160,18 @@ def test_relabel_ignores_the_steps_after_a_cut_window_ends():
     np.testing.assert_array_equal(g_short, g_pad)
 
 
+def _assert_goals_in_disc_and_invertible(shape, u, r):
+    """The goals of actions u lie in the disc of radius r, and the map is a bijection:
+    action_from_goal gives u back."""
+    g = hiro_goals.goal_from_action(u, shape, r)
+    assert float(jnp.max(jnp.linalg.norm(g, axis=-1))) <= r * (1 + 1e-6)
+    np.testing.assert_allclose(hiro_goals.action_from_goal(g, shape, r), u, atol=1e-5)
+
+
 def test_disc_goals_map_the_unit_box_onto_the_disc_without_a_far_corner():
     r = 0.6
     u = jax.random.uniform(jax.random.key(0), (4096, 2), minval=-1, maxval=1)
-    g = hiro_goals.goal_from_action(u, "disc", r)
-    # Inside the disc, and a bijection: the inverse gives the action back.
-    assert float(jnp.max(jnp.linalg.norm(g, axis=-1))) <= r * (1 + 1e-6)
-    np.testing.assert_allclose(hiro_goals.action_from_goal(g, "disc", r), u, atol=1e-5)
+    _assert_goals_in_disc_and_invertible("disc", u, r)
     # The box's boundary lands on the circle: the corner asks no farther than straight
     # ahead (a box's corner is sqrt(2) farther, what drew box goals there).
     edge = jnp.array([[1.0, 1.0], [1.0, 0.0], [-1.0, 0.3], [0.2, -1.0]])
@@ -192,9 +197,7 @@ def test_disc_goals_map_the_unit_box_onto_the_disc_without_a_far_corner():
 def test_polar_goals_put_straight_ahead_at_the_centre_and_the_corners_behind():
     r = 0.6
     u = jax.random.uniform(jax.random.key(0), (4096, 2), minval=-0.999, maxval=0.999)
-    g = hiro_goals.goal_from_action(u, "polar", r)
-    assert float(jnp.max(jnp.linalg.norm(g, axis=-1))) <= r * (1 + 1e-6)
-    np.testing.assert_allclose(hiro_goals.action_from_goal(g, "polar", r), u, atol=1e-5)
+    _assert_goals_in_disc_and_invertible("polar", u, r)
     # The actor's tanh at 0 asks for half the radius straight ahead (+x); saturated,
     # it asks for nothing (u_0 = -1) or for the full radius straight back (u_1 = +-1):
     # no saturated action points across the corridor.
