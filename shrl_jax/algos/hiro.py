@@ -62,6 +62,7 @@ from shrl_jax.algos.td3 import (
     TD3State,
     Transition,
     mean_actor_loss,
+    replay_updates,
     validate_config,
 )
 from shrl_jax.loop import (
@@ -301,22 +302,11 @@ def make_train(loop: LoopConfig, h: HIROConfig, env, shield: Shield) -> Trainer:
 
     def learn_low(agent, buffer, key, t):
         # LOW UPDATES: every trainer step; the actor delay counts global updates.
-        n_upd = h.low.updates_per_step
-
-        def one(carry, j):
-            agent, key = carry
-            key, k_sample, k_update = jax.random.split(key, 3)
-            batch = replay.sample(buffer, k_sample, h.low.batch_size)
-            index = t * n_upd + j
-            delayed = index % h.low.policy_delay == 0
-            agent, m = low.update(agent, batch, k_update, delayed)
-            return (agent, key), m
-
-        (agent, _), m = jax.lax.scan(one, (agent, key), jnp.arange(n_upd))
+        agent, m = replay_updates(low, agent, buffer, key, t * h.low.updates_per_step)
         return agent, {
-            "loss/critic_low": jnp.mean(m["loss/critic"]),
-            "loss/actor_low": mean_actor_loss(m["loss/actor"], m["train/actor_updated"]),
-            "train/q_low": jnp.mean(m["train/q_mean"]),
+            "loss/critic_low": m["loss/critic"],
+            "loss/actor_low": m["loss/actor"],
+            "train/q_low": m["train/q_mean"],
             "train/updates_low": jnp.ones((), jnp.float32),
         }
 

@@ -286,6 +286,35 @@ def mean_actor_loss(losses: jax.Array, made: jax.Array) -> jax.Array:
     return jnp.sum(losses * made) / jnp.maximum(jnp.sum(made), 1.0)
 
 
+def replay_updates(algo: TD3, agent: TD3State, buffer, key, first_index):
+    """`algo.cfg.updates_per_step` updates in a scan, each on a fresh batch from `buffer`;
+    update j moves the actor where (first_index + j) % policy_delay == 0 (the delay
+    counts a level's updates globally, so pass the number made before this step).
+
+    Returns the agent and the step's metrics: `loss/critic` and `train/q_mean` (means
+    over the updates), `loss/actor` (`mean_actor_loss`) and `train/actor_updates`."""
+    cfg = algo.cfg
+
+    def one(carry, j):
+        agent, key = carry
+        key, k_sample, k_update = jax.random.split(key, 3)
+        batch = replay.sample(buffer, k_sample, cfg.batch_size)
+        index = first_index + j
+        agent, m = algo.update(agent, batch, k_update, index % cfg.policy_delay == 0)
+        return (agent, key), m
+
+    (agent, _), m = jax.lax.scan(
+        one, (agent, key), jnp.arange(cfg.updates_per_step)
+    )
+    made = m["train/actor_updated"]
+    return agent, {
+        "loss/critic": jnp.mean(m["loss/critic"]),
+        "loss/actor": mean_actor_loss(m["loss/actor"], made),
+        "train/q_mean": jnp.mean(m["train/q_mean"]),
+        "train/actor_updates": jnp.sum(made),
+    }
+
+
 def warmup_iterations(loop: LoopConfig, cfg: TD3Config) -> int:
     """Trainer steps of uniform random actions before learning starts."""
     return math.ceil(cfg.warmup_steps / loop.num_envs)
@@ -365,26 +394,9 @@ def make_train(loop: LoopConfig, cfg: TD3Config, env, shield) -> Trainer:
         )
 
     def learn(agent, buffer, key, t):
-        # UPDATES: updates_per_step TD3 updates; the actor delay counts global updates.
-        def one(carry, j):
-            agent, key = carry
-            key, k_sample, k_update = jax.random.split(key, 3)
-            batch = replay.sample(buffer, k_sample, cfg.batch_size)
-            index = (t - warmup) * n_upd + j
-            agent, m = algo.update(
-                agent, batch, k_update, index % cfg.policy_delay == 0
-            )
-            return (agent, key), m
-
-        (agent, _), m = jax.lax.scan(one, (agent, key), jnp.arange(n_upd))
-        made = m["train/actor_updated"]
-        return agent, {
-            "loss/critic": jnp.mean(m["loss/critic"]),
-            "loss/actor": mean_actor_loss(m["loss/actor"], made),
-            "train/q_mean": jnp.mean(m["train/q_mean"]),
-            "train/actor_updates": jnp.sum(made),
-            "train/updates": jnp.ones((), jnp.float32),
-        }
+        # UPDATES: updates_per_step TD3 updates, counted from the end of warm-up.
+        agent, m = replay_updates(algo, agent, buffer, key, (t - warmup) * n_upd)
+        return agent, {**m, "train/updates": jnp.ones((), jnp.float32)}
 
     def real_step(s: SeedState, t: jax.Array) -> tuple[SeedState, dict]:
         n_seeds = s.key.shape[0]
