@@ -346,3 +346,14 @@ def test_job_order_interleaves_the_largest():
     seeds = [j[2] for j in order]
     assert seeds[0] == 64 and seeds[1] != 64 and seeds[2] == 64
     assert all(not (a == b == 64) for a, b in zip(seeds, seeds[1:]))
+
+
+def test_host_call_bench_runs_and_prints_its_tables(capsys):
+    """`python -m experiments.bench.host_call`, tiny: both callbacks and the host step
+    are timed (it calls the backend's private host step, so a change there shows here)."""
+    from experiments.bench import host_call
+
+    assert host_call.main(["calls=20", "repeats=1"]) == 0
+    out = capsys.readouterr().out
+    assert "| echo, 7 arrays in and 5 out (16 sims) |" in out
+    assert "| 16 |" in out and "| 1 |" in out
