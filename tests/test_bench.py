@@ -357,3 +357,18 @@ def test_host_call_bench_runs_and_prints_its_tables(capsys):
     out = capsys.readouterr().out
     assert "| echo, 7 arrays in and 5 out (16 sims) |" in out
     assert "| 16 |" in out and "| 1 |" in out
+
+
+def test_gym_speed_bench_runs_with_its_scan_rows(capsys):
+    """`python -m experiments.bench.gym_speed scan=true`, tiny and without the reference:
+    every row prints (its scan row calls bench.envs' worker, whose signature it must
+    follow)."""
+    from experiments.bench import gym_speed
+
+    argv = ["num_envs=2", "single_steps=20", "calls=5", "repeats=1", "reference=false",
+            "scan=true"]
+    assert gym_speed.main(argv) == 0
+    out = capsys.readouterr().out
+    for n in (1, 2):
+        assert f"| jitted scan, 100 steps a call (bench.envs) | {n} |" in out
+    assert "| `gymnasium.make_vec` (SafetyGymVectorEnv) | 2 |" in out
