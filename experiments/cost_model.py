@@ -2,7 +2,7 @@
 
     python -m experiments.cost_model env=ball_run [preset=original] [samples=500000]
         [epochs=10] [retrain=false] [drift=false] [spawn=env] [drop_invariant=false]
-        [seed=0]
+        [ensemble=1] [horizon=1] [seed=0]
         [eval_samples=200000] [cache_dir=~/.cache/shrl_jax/cost_models]
 
 env=all runs the three tasks in turn. `help` lists the options.
@@ -28,6 +28,8 @@ DEFAULTS = {
     "drift": False,
     "spawn": "env",
     "drop_invariant": False,
+    "ensemble": 1,
+    "horizon": 1,
     "retrain": False,
     "cache_dir": "",
 }
@@ -42,6 +44,10 @@ DOCS = {
     "spawn": "data episode starts: env (the task's own) or wide (across the walls)",
     "drop_invariant": "true: leave out of the input the obs dims the constraints do not "
     "depend on (Run: x along the corridor; not in the paper)",
+    "ensemble": "members fitted on bootstrap resamples (their spread is the shield's "
+    "margin, safety.kappa; 1: the paper's single model)",
+    "horizon": "steps predicted: the largest cost over H steps with the action held "
+    "(1: the paper's next step)",
     "retrain": "true: train even when a valid cached model exists (and replace it)",
     "cache_dir": "cache directory (default: $SHRL_CACHE_DIR, else "
     "~/.cache/shrl_jax/cost_models)",
@@ -51,7 +57,7 @@ def parse(argv: list[str]) -> dict:
         argv, DEFAULTS, DOCS,
         {"env": (*ENVS, "all"), "preset": PRESETS, "spawn": ("env", "wide")},
     )
-    for key in ("samples", "eval_samples", "epochs"):
+    for key in ("samples", "eval_samples", "epochs", "ensemble", "horizon"):
         if cfg[key] < 1:
             raise SystemExit(f"error: {key} must be at least 1, got {cfg[key]}")
     if cfg["samples"] < 512:
@@ -76,8 +82,8 @@ def format_report(report: dict) -> str:
     lines = [
         f"{report['env']} preset={report['preset']} drift={str(cfg['drift']).lower()} "
         f"spawn={cfg['spawn']} "
-        f"drop_invariant={str(cfg.get('drop_invariant', False)).lower()}: "
-        f"{status}",
+        f"drop_invariant={str(cfg.get('drop_invariant', False)).lower()} "
+        f"ensemble={cfg.get('ensemble', 1)} horizon={cfg.get('horizon', 1)}: {status}",
         f"  cache: {cache['path']}",
         f"  data{when}: {col['train_samples']:,} train + {col['eval_samples']:,} "
         f"held-out transitions, {col['episode_ends']:,} episode ends in the training "
@@ -101,6 +107,15 @@ def format_report(report: dict) -> str:
             f"{c['n_near']:8d} {c['crossings']:10d}        "
             f"{_pct(c['crossing_agreement'])}"
         )
+    for i, c in enumerate(ev["constraints"]):
+        if "spread_mean" in c:
+            near = c["spread_mean_near"]
+            lines.append(
+                f"    ensemble spread, constraint {i}: mean {c['spread_mean']:.3e} "
+                f"(near the wall {'n/a' if near is None else f'{near:.3e}'}); truth "
+                f"within mean + spread {_pct(c['covered_1sigma'])}; correlation with "
+                f"|error| {c['spread_error_corr']}"
+            )
     return "\n".join(lines)
 
 
@@ -117,6 +132,8 @@ def main(argv: list[str]) -> int:
         drift=cfg["drift"],
         spawn=cfg["spawn"],
         drop_invariant=cfg["drop_invariant"],
+        ensemble=cfg["ensemble"],
+        horizon=cfg["horizon"],
     )
     try:
         config.validate()

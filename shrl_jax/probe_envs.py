@@ -10,6 +10,9 @@ They carry the same metrics and info as the safety tasks (`cost`, `cost_continuo
 * `constant`: reward 1 every step, never terminates, truncated by the time limit.
   With bootstrapping through truncation Q = 1 / (1 - gamma) everywhere; treating the time
   limit as terminal would give less.
+* `WallProbe` (for the safety layer, not a trainer probe): a point on a line between walls
+  at +-1 with known double-integrator dynamics, where a one-step cost model cannot brake
+  in time and a horizon model can.
 """
 
 from __future__ import annotations
@@ -92,3 +95,61 @@ PROBE_NAMES = tuple(f"probe_{k}" for k in PROBE_KINDS)
 
 def make_probe(name: str, **kwargs) -> ProbeEnv:
     return ProbeEnv(name.removeprefix("probe_"), **kwargs)
+
+
+class WallProbe(Env):
+    """A point mass on a line between walls at y = +-1 (the safety layer's probe).
+
+    Double integrator, semi-implicit Euler with step `dt`: v' = v + accel * a_0 * dt,
+    y' = y + v' dt (a_1 is ignored); obs (y, v); constraints (y - 1, -y - 1), positive
+    past a wall, as the tasks' are. Starts y ~ U(-1, 1), v ~ U(-1, 1). One step of full
+    braking sheds only accel * dt = 0.1 m/s, so a point arriving at a wall at speed is
+    carried through it: the next-step linearisation (c' = c + v' dt, exactly linear in a)
+    sees the wall one step ahead, too late; over H steps it is seen in time.
+    """
+
+    name = "probe_wall"
+    num_constraints = 2
+
+    def __init__(self, episode_length: int = 40, dt: float = 0.1, accel: float = 1.0):
+        self.episode_length = episode_length
+        self.dt = dt
+        self.accel = accel
+
+    @property
+    def observation_size(self) -> int:
+        return 2
+
+    @property
+    def action_size(self) -> int:
+        return 2
+
+    @property
+    def backend(self) -> str:
+        return "probe"
+
+    def reset(self, rng: jax.Array) -> State:
+        return self.reset_to(jax.random.uniform(rng, (2,), minval=-1.0, maxval=1.0))
+
+    def reset_to(self, obs: jax.Array) -> State:
+        """The state at (y, v) = obs."""
+        zero = jnp.zeros(())
+        metrics = {"cost": zero, "cost_continuous": zero}
+        info = {"constraints": self.constraints(obs)}
+        return State(None, obs, zero, zero, metrics, info)
+
+    @staticmethod
+    def constraints(obs: jax.Array) -> jax.Array:
+        return jnp.stack([obs[..., 0] - 1.0, -obs[..., 0] - 1.0], axis=-1)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        a = jnp.clip(action[0], -ACTION_BOUND, ACTION_BOUND)
+        v = state.obs[1] + self.accel * a * self.dt
+        obs = jnp.stack([state.obs[0] + v * self.dt, v])
+        constraints = self.constraints(obs)
+        metrics = {
+            "cost": jnp.any(constraints > 0).astype(jnp.float32),
+            "cost_continuous": jnp.max(constraints),
+        }
+        info = {**state.info, "constraints": constraints}
+        return state.replace(obs=obs, reward=jnp.zeros(()), metrics=metrics, info=info)

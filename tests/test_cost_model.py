@@ -356,3 +356,23 @@ def test_wide_spawn_covers_the_walls():
     assert near.mean() > 0.01
     with pytest.raises(ValueError, match="unknown spawn 'x'; valid: env, wide"):
         cost_data.collector_for(ENV, PRESET, 64, 100, spawn="x")
+
+
+def test_an_ensemble_over_a_horizon_trains_caches_and_reports_its_spread(cache_dir):
+    """The extensions through the real pipeline: ball_run's data with each action held
+    for 5 steps, two bootstrap members, the cache round trip and the report's spread."""
+    cfg = dataclasses.replace(SMALL, samples=64 * 60, eval_samples=64 * 20, ensemble=2,
+                              horizon=5)
+    first = cost_training.load_or_train(ENV, PRESET, cfg, cache_dir=cache_dir)
+    assert first.report["cache"]["status"] == "trained"
+    # 64 envs x 60 blocks of 5 steps each: 250-step episodes split no block
+    assert first.report["collect"]["env_steps"] == 64 * 60 * 5
+    assert all(leaf.shape[0] == 2 for leaf in jax.tree.leaves(first.params))
+    for c in first.report["eval"]["constraints"]:
+        assert c["spread_mean"] > 0 and 0 <= c["covered_1sigma"] <= 1
+    again = cost_training.load_or_train(ENV, PRESET, cfg, cache_dir=cache_dir)
+    assert again.report["cache"]["status"] == "loaded"
+    obs = jnp.zeros((3, first.model.obs_size))
+    for a, b in zip(first.model.apply(first.params, obs),
+                    again.model.apply(again.params, obs), strict=True):
+        np.testing.assert_array_equal(a, b)

@@ -113,6 +113,7 @@ def test_safe_action_unchanged_and_disabled_passes_through():
         "safety/intervened",
         "safety/infeasible",
         "safety/box_infeasible",
+        "safety/margin",
     }
 
 

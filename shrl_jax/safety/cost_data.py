@@ -1,5 +1,7 @@
 """The cost models' training data: uniform-random-action transitions of a batched env,
-collected in jitted chunks, from the task's starts or from starts across the walls."""
+collected in jitted chunks, from the task's starts or from starts across the walls; for
+a model over a horizon of H steps, each random action is held for H steps and a sample
+is a block's start with the largest constraint value over the block."""
 
 from __future__ import annotations
 
@@ -10,6 +12,7 @@ import time
 import envs_mjx  # isort: skip
 import jax
 import jax.numpy as jnp
+import numpy as np
 from brax.envs.base import State, Wrapper
 
 from envs_mjx.wrappers import wrap_for_training
@@ -20,16 +23,21 @@ from shrl_jax.safety.cost_model import SPAWNS, Transition
 class Collector:
     """Uniform-random-action transitions from a batched env, in jitted chunks.
 
-    Every step's key is ``fold_in(key, step_index)``, so the data depend only on the
-    key and the number of envs, not on the chunk size. The step that ends an episode
-    records the finished episode's ``final_obs`` / ``final_constraints`` as ``s', c'``;
-    the next row of that env starts from the restart's ``s, c``.
+    Every step's key is ``fold_in(key, step_index // hold)``, so the data depend only on
+    the key and the number of envs, not on the chunk size, and each action is held for
+    ``hold`` steps (blocks counted from the first step; 1: a fresh action every step).
+    The step that ends an episode records the finished episode's ``final_obs`` /
+    ``final_constraints`` as ``s', c'``; the next row of that env starts from the
+    restart's ``s, c``.
     """
 
-    def __init__(self, env, num_envs: int, chunk_steps: int):
+    def __init__(self, env, num_envs: int, chunk_steps: int, hold: int = 1):
         self.env = env
         self.num_envs = num_envs
         self.chunk_steps = chunk_steps
+        self.hold = hold
+        self.env_steps = 0
+        """Env steps (summed over envs) collected so far."""
         venv = wrap_for_training(env)
         action_size = env.action_size
 
@@ -39,7 +47,7 @@ class Collector:
         def chunk(state, key, start):
             def body(state, t):
                 a = jax.random.uniform(
-                    jax.random.fold_in(key, t),
+                    jax.random.fold_in(key, t // hold),
                     (num_envs, action_size),
                     minval=-1.0,
                     maxval=1.0,
@@ -74,13 +82,54 @@ class Collector:
             state, tr = self._chunk(state, k_act, jnp.int32(i * self.chunk_steps))
             parts.append(tr)
         out = jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=0)[:steps], *parts)
+        self.env_steps += steps * self.num_envs
         return jax.block_until_ready(out)
 
     def sample(self, key: jax.Array, n: int) -> Transition:
-        """Exactly ``n`` transitions, flattened time-major to leading axis [n]."""
-        steps = math.ceil(n / self.num_envs)
-        tr = self.collect(key, steps)
-        return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:])[:n], tr)
+        """Exactly ``n`` samples, flattened time-major to leading axis [n]: transitions
+        (hold 1), or held-action blocks (:func:`held_blocks`), collected until ``n`` of
+        them lie within one episode."""
+        if self.hold == 1:
+            steps = math.ceil(n / self.num_envs)
+            tr = self.collect(key, steps)
+            return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:])[:n], tr)
+        blocks = math.ceil(n / self.num_envs)
+        while True:
+            samples = held_blocks(jax.device_get(self.collect(key, blocks * self.hold)),
+                                  self.hold)
+            got = samples.obs.shape[0]
+            if got >= n:
+                return jax.tree.map(lambda x: jnp.asarray(x[:n]), samples)
+            blocks = math.ceil(blocks * n / max(got, 1)) + 1
+
+
+def held_blocks(tr: Transition, horizon: int) -> Transition:
+    """The samples of a horizon-H model from a held-action rollout [T, B] (numpy).
+
+    One sample per block of H steps (rows kH .. kH + H - 1, the action held through
+    it) whose rows all belong to one episode (no episode ends before its last row):
+    ``s, a, c`` of its first row, ``c'`` the largest constraint value the block reaches
+    (the max over its rows' post-step ``c'``, per constraint), ``s'`` and ``done`` of
+    its last row. Flattened time-major to [N]; rows past the last whole block are left
+    out."""
+    steps = (tr.obs.shape[0] // horizon) * horizon
+
+    def blocks(x):
+        x = np.asarray(x)[:steps]
+        return x.reshape((steps // horizon, horizon) + x.shape[1:])
+
+    done = blocks(tr.done) > 0
+    keep = ~np.any(done[:, :-1], axis=1)  # [blocks, B]
+    first = lambda x: blocks(x)[:, 0][keep]
+    last = lambda x: blocks(x)[:, -1][keep]
+    return Transition(
+        obs=first(tr.obs),
+        action=first(tr.action),
+        c=first(tr.c),
+        c_next=np.max(blocks(tr.c_next), axis=1)[keep],
+        next_obs=last(tr.next_obs),
+        done=last(tr.done),
+    )
 
 
 class WideSpawn(Wrapper):
@@ -121,17 +170,22 @@ _COLLECTORS: dict[tuple, Collector] = {}
 
 
 def collector_for(
-    env_name: str, preset: str, num_envs: int, chunk_steps: int, spawn: str = "env"
+    env_name: str,
+    preset: str,
+    num_envs: int,
+    chunk_steps: int,
+    spawn: str = "env",
+    hold: int = 1,
 ) -> Collector:
     """A cached :class:`Collector` (each one compiles once per process)."""
     if spawn not in SPAWNS:
         raise ValueError(f"unknown spawn {spawn!r}; valid: {', '.join(SPAWNS)}")
-    key = (env_name, preset, num_envs, chunk_steps, spawn)
+    key = (env_name, preset, num_envs, chunk_steps, spawn, hold)
     if key not in _COLLECTORS:
         env = envs_mjx.make(env_name, preset)
         if spawn == "wide":
             env = WideSpawn(env)
-        _COLLECTORS[key] = Collector(env, num_envs, chunk_steps)
+        _COLLECTORS[key] = Collector(env, num_envs, chunk_steps, hold)
     return _COLLECTORS[key]
 
 

@@ -44,6 +44,14 @@ walls instead (:class:`WideSpawn`). ``spawn="env"`` is the default. Input domain
 (``drop_invariant``, off by default): the Run data stay within metres of the origin
 along the corridor while policies run far along it; leaving x out of the input makes
 the model the same at every x, as the constraint is (:data:`INVARIANT_INPUTS`).
+
+Beyond the paper's one-step model, two options (off by default): ``ensemble=N`` fits N
+members, each on a bootstrap resample of the data, whose mean is the model and whose
+disagreement at the proposed action, sigma(s, a), widens the safety layer's margin
+(the shield projects onto ``c + b + g x + kappa sigma <= h``, a shift of h, so the
+projection stays exact); ``horizon=H`` fits the same linear form to the largest
+constraint value over the next H steps with the action held for all of them (the data
+hold each random action for H steps), so the layer brakes while braking still helps.
 """
 
 from __future__ import annotations
@@ -129,6 +137,12 @@ class CostModelConfig:
     (INVARIANT_INPUTS: Run's x along the corridor)."""
     near_boundary: float = NEAR_BOUNDARY_DEFAULT
     """Report threshold on |c| for 'near the boundary' (see NEAR_BOUNDARY_DEFAULT)."""
+    ensemble: int = 1
+    """Extension: members fitted on bootstrap resamples; their spread sets the shield's
+    margin (SafetyConfig.kappa). 1 is the paper's single model."""
+    horizon: int = 1
+    """Extension: predict max_{j=1..H} c(s_{t+j}) with the action held for H steps (the
+    data hold each random action that long). 1 is the paper's next-step model."""
 
     def validate(self) -> None:
         """Raises ValueError naming the first bad field."""
@@ -154,15 +168,27 @@ class CostModelConfig:
             )
         if not self.near_boundary > 0:
             raise ValueError(f"near_boundary must be > 0, got {self.near_boundary}")
+        for name in ("ensemble", "horizon"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
     @property
     def steps_per_epoch(self) -> int:
         return self.samples // self.batch_size
 
     def to_json(self) -> dict:
+        """The config as JSON; the extensions added after FORMAT_VERSION 1 appear only
+        when set, so the cache keys of every model without them stay as they were."""
         d = dataclasses.asdict(self)
         d["hidden"] = list(self.hidden)
+        for name in LATER_FIELDS:
+            if d[name] == 1:
+                del d[name]
         return d
+
+
+LATER_FIELDS = ("ensemble", "horizon")
+"""CostModelConfig fields that enter the cache key only when not at their default 1."""
 
 
 # ------------------------------------------------------------------------ data record
@@ -231,6 +257,8 @@ class CostModel:
     drift: bool = False
     dropped_inputs: tuple[int, ...] = ()
     """Obs dims the network does not see (their standardised value is set to 0)."""
+    members: int = 1
+    """Ensemble members (> 1: every params leaf has a leading [members] axis)."""
 
     @classmethod
     def from_config(
@@ -246,6 +274,7 @@ class CostModel:
             config.dropout_rate,
             config.drift,
             dropped,
+            config.ensemble,
         )
 
     @classmethod
@@ -260,7 +289,14 @@ class CostModel:
         return CostNet(k * a + (k if self.drift else 0), self.hidden, self.dropout_rate)
 
     def init(self, key: jax.Array) -> dict:
-        """Parameters with identity normalisation (train() sets it from the data)."""
+        """Parameters with identity normalisation (train() sets it from the data);
+        with members > 1, one set per member stacked on a leading axis."""
+        if self.members > 1:
+            return jax.vmap(self.init_member)(jax.random.split(key, self.members))
+        return self.init_member(key)
+
+    def init_member(self, key: jax.Array) -> dict:
+        """One member's parameters (the whole model's when members == 1)."""
         net = self.net.init(key, jnp.zeros((self.obs_size,)))["params"]
         return {
             "net": net,
@@ -269,13 +305,11 @@ class CostModel:
             "out_scale": jnp.ones((self.num_constraints,)),
         }
 
-    def apply(
+    def apply_member(
         self, params: dict, obs: jax.Array, *, dropout_key: jax.Array | None = None
     ) -> tuple[jax.Array, jax.Array]:
-        """``(g [..., K, A], b [..., K])`` for obs [..., obs_dim]; dropout iff a key.
-
-        ``b`` is zero unless ``drift``.
-        """
+        """One member's ``(g [..., K, A], b [..., K])`` for obs [..., obs_dim]; dropout
+        iff a key. ``b`` is zero unless ``drift``."""
         k, a = self.num_constraints, self.action_size
         x = (jnp.asarray(obs) - params["obs_mean"]) / params["obs_std"]
         if self.dropped_inputs:
@@ -296,6 +330,32 @@ class CostModel:
         else:
             b = jnp.zeros(out.shape[:-1] + (k,), out.dtype)
         return g, b
+
+    def apply_members(
+        self, params: dict, obs: jax.Array
+    ) -> tuple[jax.Array, jax.Array]:
+        """Every member's ``(g [M, ..., K, A], b [M, ..., K])`` (M = 1 for one model)."""
+        if self.members == 1:
+            g, b = self.apply_member(params, obs)
+            return g[None], b[None]
+        return jax.vmap(lambda p: self.apply_member(p, obs))(params)
+
+    def apply(self, params: dict, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """The model's ``(g [..., K, A], b [..., K])``: the members' mean (eq. 2 is
+        linear in g and b, so the mean model predicts the mean prediction)."""
+        if self.members == 1:
+            return self.apply_member(params, obs)
+        g, b = self.apply_members(params, obs)
+        return g.mean(axis=0), b.mean(axis=0)
+
+    def spread(self, params: dict, obs: jax.Array, action: jax.Array) -> jax.Array:
+        """sigma [..., K]: the members' standard deviation of the predicted cost change
+        ``b + g a`` at obs [..., obs_dim] and action [..., A] (zeros for one model)."""
+        if self.members == 1:
+            return jnp.zeros(jnp.shape(obs)[:-1] + (self.num_constraints,))
+        g, b = self.apply_members(params, obs)
+        change = b + jnp.einsum("m...ka,...a->m...k", g, action)
+        return jnp.std(change, axis=0)
 
     def predict(self, params: dict, obs: jax.Array) -> jax.Array:
         """g(s) [K, A] (paper eq. 2) for one observation [obs_dim]; dropout off."""

@@ -64,24 +64,24 @@ def make_train(config: CostModelConfig, model: CostModel):
     epochs of ``N // config.batch_size`` minibatches, N the number of transitions in
     ``data`` (one lax.scan over epochs, one over the minibatches of each).
     ``metrics["loss/train"]`` [epochs] is the mean minibatch loss (with dropout) of
-    each epoch.
+    each epoch. An ensemble (``model.members`` > 1) fits its members side by side
+    (vmapped), each with its own key and a bootstrap resample of the N transitions
+    (N draws with replacement), all with the full data's normalisation; its params and
+    losses carry a leading [members] axis.
     """
     tx = optax.adam(config.learning_rate)
     bs = config.batch_size
 
-    def train(key: jax.Array, data: Transition):
-        n_batches = data.obs.shape[0] // bs
-        if n_batches < 1:
-            raise ValueError(f"{data.obs.shape[0]} transitions: fewer than a batch")
+    def fit_member(key, data, stats, rows):
+        """One model fitted on ``data[rows]`` (rows [N] indices; None: every row)."""
+        n = data.obs.shape[0]
+        n_batches = n // bs
         k_init, k_epochs = jax.random.split(key)
-        params = {
-            **model.init(k_init),
-            **data_statistics(model, data, config.normalize),
-        }
+        params = {**model.init_member(k_init), **stats}
         opt_state = tx.init(params["net"])
 
         def loss_fn(net, batch, dropout_key):
-            g, b = model.apply(
+            g, b = model.apply_member(
                 {**params, "net": net}, batch.obs, dropout_key=dropout_key
             )
             return linear_cost_loss(g, b, batch.c, batch.action, batch.c_next)[0]
@@ -103,7 +103,9 @@ def make_train(config: CostModelConfig, model: CostModel):
 
         def epoch(carry, k):
             k_perm, k_drop = jax.random.split(k)
-            perm = jax.random.permutation(k_perm, data.obs.shape[0])[: n_batches * bs]
+            perm = jax.random.permutation(k_perm, n)[: n_batches * bs]
+            if rows is not None:
+                perm = rows[perm]
             xs = (perm.reshape(n_batches, bs), jax.random.split(k_drop, n_batches))
             carry, losses = jax.lax.scan(minibatch, carry, xs)
             return carry, jnp.mean(losses)
@@ -112,6 +114,19 @@ def make_train(config: CostModelConfig, model: CostModel):
             epoch, (params["net"], opt_state), jax.random.split(k_epochs, config.epochs)
         )
         return {**params, "net": net}, {"loss/train": losses}
+
+    def train(key: jax.Array, data: Transition):
+        n = data.obs.shape[0]
+        if n // bs < 1:
+            raise ValueError(f"{n} transitions: fewer than a batch")
+        stats = data_statistics(model, data, config.normalize)
+        if model.members == 1:
+            return fit_member(key, data, stats, None)
+        keys = jax.random.split(key, model.members)
+        rows = jax.vmap(
+            lambda k: jax.random.randint(jax.random.fold_in(k, 1), (n,), 0, n)
+        )(keys)
+        return jax.vmap(fit_member, in_axes=(0, None, None, 0))(keys, data, stats, rows)
 
     return train
 
@@ -130,9 +145,15 @@ def evaluate(
     (``(c > 0) != (c' > 0)``), and ``crossing_agreement`` the model's sign
     agreement on them.
     ``mse_zero_action``: the MSE of predicting ``c' = c`` (the model's reference).
+    An ensemble adds its spread sigma (:func:`_spread_figures`).
     """
     g, b = jax.jit(model.apply)(params, data.obs)
     pred = np.asarray(data.c + b + jnp.einsum("nka,na->nk", g, data.action), np.float64)
+    spread = (
+        np.asarray(jax.jit(model.spread)(params, data.obs, data.action), np.float64)
+        if model.members > 1
+        else None
+    )
     c, c_next = np.asarray(data.c, np.float64), np.asarray(data.c_next, np.float64)
     g = np.asarray(g)
     out = []
@@ -158,10 +179,26 @@ def evaluate(
                 if cross.any()
                 else None,
                 "g_mean": g[:, i].mean(axis=0).tolist(),
+                **(_spread_figures(spread[:, i], pred[:, i], c_next[:, i], near)
+                   if spread is not None else {}),
             }
         )
     return {"n": int(c.shape[0]), "near_boundary": near_boundary, "constraints": out}
 
+
+def _spread_figures(sigma, pred, truth, near) -> dict:
+    """An ensemble's disagreement against its error on held-out data: the mean sigma
+    (overall and near the wall), how often the truth lies within pred + sigma (the
+    margin kappa = 1 adds), and the correlation of sigma with |error| (does the spread
+    point at the states the mean model gets wrong?)."""
+    err = np.abs(pred - truth)
+    corr = np.corrcoef(sigma, err)[0, 1] if sigma.std() > 0 and err.std() > 0 else None
+    return {
+        "spread_mean": float(sigma.mean()),
+        "spread_mean_near": float(sigma[near].mean()) if near.any() else None,
+        "covered_1sigma": float(np.mean(truth <= pred + sigma)),
+        "spread_error_corr": None if corr is None else float(corr),
+    }
 
 
 # --------------------------------------------------------------------------- driver
@@ -180,7 +217,8 @@ def train_and_evaluate(
     log = log or (lambda msg: None)
     config.validate()
     collector = collector_for(
-        env_name, preset, config.num_envs, config.chunk_steps, config.spawn
+        env_name, preset, config.num_envs, config.chunk_steps, config.spawn,
+        config.horizon,
     )
     env = collector.env
     model = CostModel.for_env(config, env)
@@ -188,8 +226,10 @@ def train_and_evaluate(
 
     log(f"collecting {config.samples:,} + {config.eval_samples:,} transitions ...")
     t0 = time.perf_counter()
+    steps_before = collector.env_steps
     data = collector.sample(k_data, config.samples)
     collect_s = time.perf_counter() - t0
+    env_steps = collector.env_steps - steps_before
     t0 = time.perf_counter()
     held_out = collector.sample(k_eval, config.eval_samples)
     eval_collect_s = time.perf_counter() - t0
@@ -215,7 +255,8 @@ def train_and_evaluate(
             "compile_s": round(collector.compile_s, 2),
             "train_samples": config.samples,
             "train_collect_s": round(collect_s, 2),
-            "env_steps_per_s": round(config.samples / collect_s),
+            "env_steps": env_steps,
+            "env_steps_per_s": round(env_steps / collect_s),
             "eval_samples": config.eval_samples,
             "eval_collect_s": round(eval_collect_s, 2),
             "episode_ends": int(np.asarray(data.done).sum()),
@@ -224,7 +265,10 @@ def train_and_evaluate(
             "compile_s": round(train_compile_s, 2),
             "train_s": round(train_s, 2),
             "steps": config.epochs * config.steps_per_epoch,
-            "loss_per_epoch": [float(x) for x in losses],
+            # an ensemble's: the members' mean
+            "loss_per_epoch": [
+                float(x) for x in losses.reshape(-1, config.epochs).mean(axis=0)
+            ],
         },
         "eval": evaluate(model, params, held_out, config.near_boundary),
         "device": str(jax.devices()[0].device_kind),

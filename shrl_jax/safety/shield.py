@@ -10,7 +10,12 @@ action box (`envs_mjx.env.ACTION_BOUND`)::
 
 Where no action in the box is safe, as much of the unbounded correction as fits in the
 box is executed (`safety/box_infeasible` counts it); `safety.bounds=clip` is the paper's
-project-then-clip. The default cost model adds a drift term, wide-spawn data and
+project-then-clip. Two extensions beyond the paper, off by default: an ensemble cost
+model (`safety.cost_model.ensemble=5 safety.kappa=1`) moves each wall in by kappa times
+its members' spread at the proposed action, `h - kappa sigma_i(s, clip(a))` (a shift of
+h, so the projection stays exact; `safety/margin` logs it), and a horizon model
+(`safety.cost_model.horizon=10`) makes c + b + g x the largest cost over the next H steps
+with x held, so the layer starts braking while braking is still possible. The default cost model adds a drift term, wide-spawn data and
 leaves Run's x out of its input (`safety.cost_model.drift=false
 safety.cost_model.spawn=env safety.cost_model.drop_invariant=false` is the paper's).
 Why these defaults differ from the paper: README ("Quick start", "Cost models").
@@ -53,6 +58,9 @@ class SafetyConfig:
     bounds: str = "box"
     """box: project within the action box (see above); clip: the paper's projection,
     then clip to the box."""
+    kappa: float = 0.0
+    """Margin in ensemble spreads: each constraint's threshold becomes h - kappa sigma
+    (needs cost_model.ensemble > 1; 0: the mean model's projection)."""
 
 
 BOUNDS = ("box", "clip")
@@ -73,6 +81,13 @@ def validate(cfg: SafetyConfig) -> None:
         raise ValueError(
             f"safety.bounds must be one of {', '.join(BOUNDS)}, got {cfg.bounds!r}"
         )
+    if not cfg.kappa >= 0:
+        raise ValueError(f"safety.kappa must be >= 0, got {cfg.kappa}")
+    if cfg.kappa > 0 and cfg.cost_model.ensemble < 2:
+        raise ValueError(
+            f"safety.kappa={cfg.kappa} needs safety.cost_model.ensemble >= 2 (a spread), "
+            f"got ensemble={cfg.cost_model.ensemble}"
+        )
     cfg.cost_model.validate()
 
 
@@ -86,6 +101,8 @@ class Shield(NamedTuple):
     threshold: float = 0.0
     action_size: int = 2
     bounds: str = "box"
+    kappa: float = 0.0
+    """Margin in ensemble spreads (SafetyConfig.kappa)."""
 
     @property
     def enabled(self) -> bool:
@@ -106,30 +123,35 @@ class Shield(NamedTuple):
         the action was changed), `safety/infeasible` (1 where even outside the box no
         action satisfies every linearised constraint), `safety/box_infeasible` (1 where
         no action inside the box does, so the executed action still has a predicted
-        violation; with bounds=clip, where clipping re-violated a predicted constraint).
+        violation; with bounds=clip, where clipping re-violated a predicted constraint),
+        `safety/margin` (the largest kappa sigma_i subtracted from h; 0 without kappa).
         """
         batch = action.shape[:-1]
         if not self.enabled:
             zero = jnp.zeros(batch, jnp.float32)
-            return action, zero, self._metrics(zero, zero, zero, zero)
+            return action, zero, self._metrics(zero, zero, zero, zero, zero)
 
         low, high = -ACTION_BOUND, ACTION_BOUND
 
         def one(o, c, a):
             g, b = self.model.apply(self.params, o)
             c_pred = c + b  # the drift term (zero unless the model learned one)
-            h = jnp.full(c.shape, self.threshold, jnp.float32)
+            margin = jnp.zeros(c.shape, jnp.float32)
+            if self.kappa > 0:
+                a_c = jnp.clip(a, low, high)
+                margin = self.kappa * self.model.spread(self.params, o, a_c)
+            h = self.threshold - margin
             if self.bounds == "box":
                 info = safety_layer.project_into_box(a, c_pred, g, h, low, high)
-                return info.safe_action, info.feasible, ~info.in_box_feasible
+                return info.safe_action, info.feasible, ~info.in_box_feasible, margin
             a_c = jnp.clip(a, low, high)
             info = safety_layer.project_with_info(a_c, c_pred, g, h)
             executed = jnp.clip(info.safe_action, low, high)
             violated = jnp.any(c_pred + g @ executed > h + 1e-6)
-            return executed, info.feasible, violated & info.feasible
+            return executed, info.feasible, violated & info.feasible, margin
 
         flat = lambda x: x.reshape((-1,) + x.shape[len(batch) :])
-        executed, feasible, box_infeasible = jax.vmap(one)(
+        executed, feasible, box_infeasible, margin = jax.vmap(one)(
             flat(obs), flat(constraints), flat(action)
         )
         executed = executed.reshape(action.shape)
@@ -137,17 +159,19 @@ class Shield(NamedTuple):
         intervened = (correction > 0).astype(jnp.float32)
         infeasible = 1.0 - feasible.reshape(batch).astype(jnp.float32)
         box_infeasible = box_infeasible.reshape(batch).astype(jnp.float32)
+        margin = jnp.max(margin, axis=-1).reshape(batch)
         return executed, correction, self._metrics(
-            correction, intervened, infeasible, box_infeasible
+            correction, intervened, infeasible, box_infeasible, margin
         )
 
     @staticmethod
-    def _metrics(correction, intervened, infeasible, box_infeasible) -> dict:
+    def _metrics(correction, intervened, infeasible, box_infeasible, margin) -> dict:
         return {
             "safety/correction": correction,
             "safety/intervened": intervened,
             "safety/infeasible": infeasible,
             "safety/box_infeasible": box_infeasible,
+            "safety/margin": margin,
         }
 
 
@@ -185,4 +209,5 @@ def make_shield(cfg, env, log=None) -> Shield:
         threshold=float(cfg.safety.threshold),
         action_size=env.action_size,
         bounds=cfg.safety.bounds,
+        kappa=float(cfg.safety.kappa),
     )
