@@ -134,6 +134,11 @@ def measure(out: Path, data: dict, drop_invariant: str, entry: str = "") -> dict
                                 cache_dir=cfg.safety.cache_dir or None)
         model, params = trained.model, trained.params
         where = trained.report["cache"]["path"]
+    if config.horizon > 1:
+        raise ValueError(
+            f"the model {where} predicts the largest cost over horizon={config.horizon} "
+            "held steps; this tool measures next-step predictions (horizon=1 models only)"
+        )
     tr = Transition(data["obs"], data["action"], data["c"], data["c_next"], None, None)
     report = evaluate(model, params, tr, config.near_boundary)
     predict = jax.jit(jax.vmap(model.predict_cost, in_axes=(None, 0, 0, 0)))

@@ -203,9 +203,57 @@ def load_cell(path: Path) -> dict | None:
                 (sel["episode_cost_continuous"][-last:] < 0).mean()
             ),
         }
+    shield = _shield_figures(path / "train_metrics.csv")
+    for s, figures in shield.items():
+        if s in per_seed:
+            per_seed[s].update(figures)
     summary = json.loads((path / "summary.json").read_text()) if is_done(path) else {}
     return {"metrics": m, "per_seed": per_seed, "complete": bool(summary),
-            "summary": summary}
+            "summary": summary, "shielded": bool(shield)}
+
+
+SHIELD_FIGURES = {"intervened": "safety/intervened",
+                  "box_infeasible": "safety/box_infeasible", "margin": "safety/margin"}
+"""The safety layer's per-step figures in a cell's train_metrics.csv (fraction of actions
+changed, fraction with no safe action in the box, the ensemble margin kappa sigma)."""
+
+
+def _shield_figures(path: Path) -> dict[int, dict]:
+    """Per seed, the mean of SHIELD_FIGURES over its last tenth of logged chunks; {} for a
+    cell without a shield (every row zero) or without the file."""
+    from shrl_jax.run_files import read_metrics
+
+    if not path.exists():
+        return {}
+    m = read_metrics(path, columns=None)
+    if "safety/intervened" not in m or not np.any(m["safety/intervened"]):
+        return {}
+    out = {}
+    for s in np.unique(m["seed"]).astype(int):
+        mask = m["seed"] == s
+        last = max(1, math.ceil(int(mask.sum()) * LAST_FRACTION))
+        out[int(s)] = {name: float(m[col][mask][-last:].mean())
+                       for name, col in SHIELD_FIGURES.items() if col in m}
+    return out
+
+
+def shield_rows(cells: dict) -> list[str]:
+    """RESULTS.md's table of the safety layer in the shielded cells (empty if none)."""
+    shielded = {k: c for k, c in cells.items() if c["shielded"]}
+    if not shielded:
+        return []
+    rows = ["## The safety layer, last tenth of training", "",
+            "Means over each seed's last tenth of logged chunks, then over seeds (the "
+            "per-step figures of train_metrics.csv).", "",
+            "| task | algorithm | actions changed | no safe action in the box | "
+            "margin kappa sigma |",
+            "|---|---|---|---|---|"]
+    for (env, algo), cell in shielded.items():
+        mean = {k: float(np.mean([p.get(k, np.nan) for p in cell["per_seed"].values()]))
+                for k in SHIELD_FIGURES}
+        rows.append(f"| {TITLES.get(env, env)} | {algo} | {mean['intervened']:.1%} | "
+                    f"{mean['box_infeasible']:.1%} | {mean['margin']:.2e} |")
+    return [*rows, ""]
 
 
 def _mean_ci(values) -> tuple[float, float]:
@@ -376,6 +424,7 @@ def write_report(out: Path, opts: dict, envs, algos, timings: dict, log=print,
         "",
         *rows,
         "",
+        *shield_rows(cells),
         "## The paper's claims",
         "",
         *verdicts(final),

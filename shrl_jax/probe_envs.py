@@ -26,7 +26,19 @@ from envs_mjx.env import ACTION_BOUND
 BANDIT_TARGET = (0.3, -0.5)
 
 
-class ProbeEnv(Env):
+class TwoActionProbe(Env):
+    """What every probe shares: two action dims, no physics backend."""
+
+    @property
+    def action_size(self) -> int:
+        return 2
+
+    @property
+    def backend(self) -> str:
+        return "probe"
+
+
+class ProbeEnv(TwoActionProbe):
     def __init__(self, kind: str, episode_length: int = 4, obs_size: int = 3):
         if kind not in PROBE_KINDS:
             raise ValueError(f"unknown probe {kind!r}; valid: {', '.join(PROBE_KINDS)}")
@@ -39,14 +51,6 @@ class ProbeEnv(Env):
     @property
     def observation_size(self) -> int:
         return self._obs_size
-
-    @property
-    def action_size(self) -> int:
-        return 2
-
-    @property
-    def backend(self) -> str:
-        return "probe"
 
     def _obs(self, key):
         # Random observations the value must not depend on (it is the same everywhere).
@@ -97,7 +101,7 @@ def make_probe(name: str, **kwargs) -> ProbeEnv:
     return ProbeEnv(name.removeprefix("probe_"), **kwargs)
 
 
-class WallProbe(Env):
+class WallProbe(TwoActionProbe):
     """A point mass on a line between walls at y = +-1 (the safety layer's probe).
 
     Double integrator, semi-implicit Euler with step `dt`: v' = v + accel * a_0 * dt,
@@ -119,14 +123,6 @@ class WallProbe(Env):
     @property
     def observation_size(self) -> int:
         return 2
-
-    @property
-    def action_size(self) -> int:
-        return 2
-
-    @property
-    def backend(self) -> str:
-        return "probe"
 
     def reset(self, rng: jax.Array) -> State:
         return self.reset_to(jax.random.uniform(rng, (2,), minval=-1.0, maxval=1.0))

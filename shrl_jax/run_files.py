@@ -136,10 +136,14 @@ def diagnostic_rows(
     return rows
 
 
-def read_metrics(path: Path) -> dict[str, np.ndarray]:
+def read_metrics(path: Path, columns=CSV_COLUMNS) -> dict[str, np.ndarray]:
+    """The columns of a metrics CSV as float arrays: metrics.csv's by default, every
+    column of the file (train_metrics.csv's diagnostics) with columns=None."""
     with Path(path).open() as f:
-        rows = list(csv.DictReader(f))
-    return {c: np.array([float(r[c]) for r in rows]) for c in CSV_COLUMNS}
+        reader = csv.DictReader(f)
+        rows = list(reader)
+        names = (reader.fieldnames or []) if columns is None else columns
+    return {c: np.array([float(r[c]) for r in rows]) for c in names}
 
 
 def ci95(x: np.ndarray) -> float:

@@ -17,13 +17,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from brax.envs.base import Env, State
+from brax.envs.base import State
 
 from shrl_jax import replay
 from shrl_jax.algos import hiro_goals
 from shrl_jax.algos.hiro import HIROConfig
 from shrl_jax.algos.hiro_goals import HighTransition
 from shrl_jax.algos.td3 import TD3Config
+from shrl_jax.probe_envs import TwoActionProbe
 from shrl_jax.registry import RunConfig, make_train, run_defaults, seed_keys, validate
 from shrl_jax.run_files import diagnostic_keys, diagnostic_rows
 from shrl_jax.safety import projection as safety_layer
@@ -327,7 +328,7 @@ EPISODE = 4
 C = 3
 
 
-class EchoProbe(Env):
+class EchoProbe(TwoActionProbe):
     """Reward 1 per step, episodes of EPISODE steps (truncated), obs = 3 random numbers
     and the last executed action; constraints (a0, -a0) of it (zeros at reset)."""
 
@@ -337,14 +338,6 @@ class EchoProbe(Env):
     @property
     def observation_size(self) -> int:
         return 5
-
-    @property
-    def action_size(self) -> int:
-        return 2
-
-    @property
-    def backend(self) -> str:
-        return "probe"
 
     def _state(self, key, action, reward):
         k_obs, k_next = jax.random.split(key)

@@ -15,7 +15,8 @@ import pytest
 from scipy.optimize import minimize
 
 from shrl_jax.probe_envs import WallProbe
-from shrl_jax.safety import cost_cache, shield as shield_lib
+from shrl_jax.safety import cost_cache
+from shrl_jax.safety import shield as shield_lib
 from shrl_jax.safety.cost_data import Collector, held_blocks
 from shrl_jax.safety.cost_model import CostModel, CostModelConfig, Transition
 from shrl_jax.safety.cost_training import make_train

@@ -82,6 +82,28 @@ def test_a_started_cell_without_episodes_is_not_reported(tmp_path):
     assert sweep.load_cell(tmp_path) is None
 
 
+def test_the_safety_layer_table_reads_each_seeds_last_tenth(tmp_path):
+    """Ten chunks per seed: the last tenth is the last chunk; two episodes per seed."""
+    (tmp_path / "metrics.csv").write_text(
+        "seed,env,env_steps,episode_return,episode_cost,episode_cost_continuous,"
+        "episode_length,wall_time_s\n"
+        "0,0,10,1,0,-1,10,1\n0,0,20,2,0,3,10,2\n1,0,10,1,0,-1,10,1\n1,0,20,2,0,-2,10,2\n")
+    rows = ["seed,chunk,env_steps,safety/box_infeasible,safety/intervened,safety/margin"]
+    for s in (0, 1):
+        rows += [f"{s},{c},{c * 10},0,0.1,0" for c in range(1, 10)]
+        rows.append(f"{s},10,100,{0.2 + s * 0.2},{0.5 + s},{1e-3 * (s + 1)}")
+    (tmp_path / "train_metrics.csv").write_text("\n".join(rows) + "\n")
+    cell = sweep.load_cell(tmp_path)
+    assert cell["shielded"] and cell["per_seed"][1]["box_infeasible"] == pytest.approx(0.4)
+    table = "\n".join(sweep.shield_rows({("ball_run", "safe_hiro"): cell}))
+    # intervened (0.5 + 1.5) / 2, box-infeasible (0.2 + 0.4) / 2, margin 1.5e-3
+    assert "| Ball Run | safe_hiro | 100.0% | 30.0% | 1.50e-03 |" in table
+    # A cell whose shield never acted (a non-safe algorithm) gets no row.
+    (tmp_path / "train_metrics.csv").write_text("\n".join(
+        ["seed,chunk,env_steps,safety/intervened", "0,1,10,0"]) + "\n")
+    assert sweep.shield_rows({("ball_run", "hiro"): sweep.load_cell(tmp_path)}) == []
+
+
 def test_bad_input_is_one_line():
     for args, word in (
         (["algos=td3,nope"], "nope"),
