@@ -1,8 +1,9 @@
 """The safety layer beyond the paper: an ensemble cost model whose spread moves the walls in
 (`safety.kappa`), and a model of the largest cost over H steps with the action held
 (`cost_model.horizon`). On the wall probe (`shrl_jax.probe_envs.WallProbe`), whose
-dynamics are known, so the data, the fit and the closed loop can be checked by hand; the
-margin's projection against SLSQP. Each model is fitted once per module (seconds)."""
+dynamics are known, so the data, the fit and the closed loop can be checked by hand
+(`experiments.safety_probe` fits and drives them); the margin's projection against
+SLSQP. Each model is fitted once per module (seconds)."""
 
 from __future__ import annotations
 
@@ -14,51 +15,31 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from shrl_jax.probe_envs import WallProbe
+from experiments.safety_probe import PROBE, STARTS, closed_loop, fit
 from shrl_jax.safety import cost_cache
 from shrl_jax.safety import shield as shield_lib
 from shrl_jax.safety.cost_data import Collector, held_blocks
-from shrl_jax.safety.cost_model import CostModel, CostModelConfig, Transition
-from shrl_jax.safety.cost_training import make_train
+from shrl_jax.safety.cost_model import CostModelConfig, Transition
 from shrl_jax.safety.shield import SafetyConfig, Shield
 
-PROBE = WallProbe(episode_length=60)
 HORIZON = 15
-NUM_ENVS, CHUNK = 500, 60
-FIT = CostModelConfig(samples=40_000, num_envs=NUM_ENVS, chunk_steps=CHUNK, epochs=10,
-                      batch_size=512, drift=True)
-
-
-def _fit(horizon: int, members: int = 1, keep=None):
-    """(model, params, data) of a cost model fitted on the probe's held-action data;
-    `keep(data) -> mask` restricts the data (to leave a region out)."""
-    collector = Collector(PROBE, NUM_ENVS, CHUNK, hold=horizon)
-    data = jax.device_get(collector.sample(jax.random.key(1), FIT.samples))
-    if keep is not None:
-        mask = keep(data)
-        data = jax.tree.map(lambda x: x[mask], data)
-    data = Transition(*(jnp.asarray(x) for x in data[:4]), None, None)
-    model = CostModel(obs_size=2, num_constraints=2, action_size=2, drift=True,
-                      members=members)
-    params, metrics = jax.jit(make_train(FIT, model))(jax.random.key(2), data)
-    assert np.all(np.isfinite(np.asarray(metrics["loss/train"])))
-    return model, params, data
+CHUNK = PROBE.episode_length
 
 
 @pytest.fixture(scope="module")
 def one_step():
-    return _fit(1)
+    return fit(1)
 
 
 @pytest.fixture(scope="module")
 def horizon():
-    return _fit(HORIZON)
+    return fit(HORIZON)
 
 
 @pytest.fixture(scope="module")
 def ensemble():
     """Five members fitted where |y| < 0.5 only: the walls lie outside their data."""
-    return _fit(1, members=5, keep=lambda d: np.abs(d.obs[:, 0]) < 0.5)
+    return fit(1, members=5, keep=lambda d: np.abs(d.obs[:, 0]) < 0.5)
 
 
 def _held_max(obs, action, steps):
@@ -120,28 +101,13 @@ def test_the_one_step_model_is_right_about_the_next_step(one_step):
     np.testing.assert_allclose(b[:, 0], obs[:, 1] * dt, atol=5e-3)
 
 
-def _closed_loop(shield, start, push, steps=80):
-    """Constraint values of the probe driven by a policy that always pushes `push`,
-    behind `shield`."""
-    state = PROBE.reset_to(jnp.asarray(start, jnp.float32))
-    proposed = jnp.asarray([push, 0.0])
-
-    def body(state, _):
-        executed, _, _ = shield.apply(state.obs, state.info["constraints"], proposed)
-        state = PROBE.step(state, executed)
-        return state, state.info["constraints"]
-
-    return np.asarray(jax.jit(lambda s: jax.lax.scan(body, s, None, steps)[1])(state))
-
-
-@pytest.mark.parametrize("start,push", [((-0.5, 0.0), 1.0), ((0.5, 0.0), -1.0),
-                                        ((-0.9, 0.6), 1.0)])
+@pytest.mark.parametrize("start,push", STARTS)
 def test_the_horizon_layer_brakes_in_time_where_the_one_step_layer_cannot(
     one_step, horizon, start, push
 ):
     worst = {}
     for name, (model, params, _) in (("one_step", one_step), ("horizon", horizon)):
-        c = _closed_loop(Shield(model=model, params=params), start, push)
+        c = closed_loop(Shield(model=model, params=params), start, push)
         worst[name] = float(c.max())
     # One step of braking sheds 0.1 m/s: the next-step layer arrives too fast and is
     # carried tens of centimetres through the wall.
@@ -240,3 +206,14 @@ def test_bad_extension_settings_are_one_line_errors(cfg, match):
     with pytest.raises(ValueError, match=match) as e:
         shield_lib.validate(cfg)
     assert "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("argv,word", [(["horizons=ten"], "horizons=ten"),
+                                       (["horizons=0"], "horizons=0"),
+                                       (["samples=3"], "samples=3")])
+def test_the_probe_scripts_bad_input_is_one_line(argv, word):
+    from experiments import safety_probe
+
+    with pytest.raises(SystemExit) as e:
+        safety_probe.main(argv)
+    assert word in str(e.value) and "\n" not in str(e.value)

@@ -351,11 +351,19 @@ class CostModel:
     def spread(self, params: dict, obs: jax.Array, action: jax.Array) -> jax.Array:
         """sigma [..., K]: the members' standard deviation of the predicted cost change
         ``b + g a`` at obs [..., obs_dim] and action [..., A] (zeros for one model)."""
+        return self.apply_with_spread(params, obs, action)[2]
+
+    def apply_with_spread(
+        self, params: dict, obs: jax.Array, action: jax.Array
+    ) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """``(g, b, sigma)``: :meth:`apply` and :meth:`spread` from one pass over the
+        members (what the shield needs for its margin)."""
         if self.members == 1:
-            return jnp.zeros(jnp.shape(obs)[:-1] + (self.num_constraints,))
+            g, b = self.apply_member(params, obs)
+            return g, b, jnp.zeros(jnp.shape(obs)[:-1] + (self.num_constraints,))
         g, b = self.apply_members(params, obs)
         change = b + jnp.einsum("m...ka,...a->m...k", g, action)
-        return jnp.std(change, axis=0)
+        return g.mean(axis=0), b.mean(axis=0), jnp.std(change, axis=0)
 
     def predict(self, params: dict, obs: jax.Array) -> jax.Array:
         """g(s) [K, A] (paper eq. 2) for one observation [obs_dim]; dropout off."""

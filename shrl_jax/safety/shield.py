@@ -134,12 +134,15 @@ class Shield(NamedTuple):
         low, high = -ACTION_BOUND, ACTION_BOUND
 
         def one(o, c, a):
-            g, b = self.model.apply(self.params, o)
-            c_pred = c + b  # the drift term (zero unless the model learned one)
-            margin = jnp.zeros(c.shape, jnp.float32)
             if self.kappa > 0:
-                a_c = jnp.clip(a, low, high)
-                margin = self.kappa * self.model.spread(self.params, o, a_c)
+                g, b, sigma = self.model.apply_with_spread(
+                    self.params, o, jnp.clip(a, low, high)
+                )
+                margin = self.kappa * sigma
+            else:
+                g, b = self.model.apply(self.params, o)
+                margin = jnp.zeros(c.shape, jnp.float32)
+            c_pred = c + b  # the drift term (zero unless the model learned one)
             h = self.threshold - margin
             if self.bounds == "box":
                 info = safety_layer.project_into_box(a, c_pred, g, h, low, high)
