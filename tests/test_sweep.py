@@ -98,6 +98,14 @@ def test_the_safety_layer_table_reads_each_seeds_last_tenth(tmp_path):
     table = "\n".join(sweep.shield_rows({("ball_run", "safe_hiro"): cell}))
     # intervened (0.5 + 1.5) / 2, box-infeasible (0.2 + 0.4) / 2, margin 1.5e-3
     assert "| Ball Run | safe_hiro | 100.0% | 30.0% | 1.50e-03 |" in table
+    # A cell logged before the margin metric existed shows none.
+    text = (tmp_path / "train_metrics.csv").read_text().replace(",safety/margin", "")
+    (tmp_path / "train_metrics.csv").write_text(
+        "\n".join(r.rpartition(",")[0] if i else r
+                  for i, r in enumerate(text.splitlines())) + "\n")
+    table = "\n".join(sweep.shield_rows({("ball_run", "safe_hiro"):
+                                         sweep.load_cell(tmp_path)}))
+    assert "| Ball Run | safe_hiro | 100.0% | 30.0% | - |" in table
     # A cell whose shield never acted (a non-safe algorithm) gets no row.
     (tmp_path / "train_metrics.csv").write_text("\n".join(
         ["seed,chunk,env_steps,safety/intervened", "0,1,10,0"]) + "\n")
