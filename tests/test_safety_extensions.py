@@ -128,6 +128,13 @@ def test_ensemble_members_differ_and_their_mean_is_the_model(ensemble):
     np.testing.assert_allclose(g, g_m.mean(axis=0), rtol=1e-6)
     np.testing.assert_allclose(b, b_m.mean(axis=0), rtol=1e-6, atol=1e-8)
     assert float(jnp.std(b_m, axis=0).min()) > 0.0
+    a = jnp.asarray([[0.5, -1.0], [1.0, 0.2]])
+    by_hand = np.std(np.asarray(b_m) + np.einsum("mnka,na->mnk", g_m, a), axis=0)
+    np.testing.assert_allclose(model.spread(params, obs, a), by_hand, rtol=1e-4)
+    g1, b1, sigma = model.apply_with_spread(params, obs, a)
+    np.testing.assert_allclose(b1, b, rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(sigma, by_hand, rtol=1e-4)
+    np.testing.assert_allclose(g1, g, rtol=1e-6)
 
 
 def test_the_spread_grows_where_the_members_had_no_data(ensemble):
@@ -161,9 +168,8 @@ def test_the_margin_shifts_each_wall_by_kappa_spreads(ensemble):
     c = PROBE.constraints(obs)
     a = jnp.asarray(rng.uniform(-1.5, 1.5, (n, 2)), jnp.float32)
     wide = Shield(model=model, params=params, kappa=2.0)
-    executed, _, m = wide.apply(obs, c, a)
-    g, b = model.apply(params, obs)
-    sigma = model.spread(params, obs, jnp.clip(a, -1, 1))
+    executed, _, m = jax.jit(wide.apply)(obs, c, a)
+    g, b, sigma = jax.jit(model.apply_with_spread)(params, obs, jnp.clip(a, -1, 1))
     np.testing.assert_allclose(m["safety/margin"], 2 * sigma.max(axis=-1), rtol=1e-5)
     checked = 0
     for i in range(n):
@@ -176,7 +182,7 @@ def test_the_margin_shifts_each_wall_by_kappa_spreads(ensemble):
         checked += 1
     assert checked >= n // 4
     plain = Shield(model=model, params=params)
-    executed0, _, m0 = plain.apply(obs, c, a)
+    executed0, _, m0 = jax.jit(plain.apply)(obs, c, a)
     np.testing.assert_array_equal(m0["safety/margin"], 0.0)
     # The wider margin intervenes at least as often, and moves some action further.
     assert np.all(np.asarray(m["safety/intervened"]) >= np.asarray(m0["safety/intervened"]))
