@@ -89,6 +89,22 @@ def test_horizon_data_hold_the_action_and_record_the_blocks_worst_cost():
     )
 
 
+def test_horizon_samples_are_the_rollouts_first_blocks_collected_no_further_than_needed():
+    """Blocks of 25 steps across 60-step episodes (some dropped): sample() equals one long
+    rollout cut into blocks, and stops at the first chunk (of whole blocks) that holds n."""
+    hold, envs, n = 25, 4, 50
+    collector = Collector(PROBE, envs, CHUNK, hold=hold)
+    assert collector.chunk_steps == 75
+    key = jax.random.key(5)
+    got = jax.device_get(collector.sample(key, n))
+    steps_taken = collector.env_steps
+    cut = lambda chunks: held_blocks(jax.device_get(collector.collect(key, chunks * 75)), hold)
+    for a, b in zip(got, cut(20)):
+        np.testing.assert_array_equal(a, b[:n])
+    chunks = next(k for k in range(1, 20) if cut(k).obs.shape[0] >= n)
+    assert steps_taken == chunks * 75 * envs
+
+
 # --------------------------------------------------------------------- closed loop
 def test_the_one_step_model_is_right_about_the_next_step(one_step):
     """On this probe c' = c + (v + accel a dt) dt exactly: g = accel dt^2 on a_0."""

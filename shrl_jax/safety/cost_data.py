@@ -16,7 +16,6 @@ import numpy as np
 from brax.envs.base import State, Wrapper
 
 from envs_mjx.wrappers import wrap_for_training
-
 from shrl_jax.safety.cost_model import SPAWNS, Transition
 
 
@@ -34,7 +33,9 @@ class Collector:
     def __init__(self, env, num_envs: int, chunk_steps: int, hold: int = 1):
         self.env = env
         self.num_envs = num_envs
-        self.chunk_steps = chunk_steps
+        # Whole blocks per chunk (the data depend on the step index only, not on the
+        # chunking), so that sample() can cut each chunk into blocks as it arrives.
+        self.chunk_steps = math.ceil(chunk_steps / hold) * hold
         self.hold = hold
         self.env_steps = 0
         """Env steps (summed over envs) collected so far."""
@@ -63,7 +64,7 @@ class Collector:
                 )
                 return nxt, tr
 
-            return jax.lax.scan(body, state, start + jnp.arange(chunk_steps))
+            return jax.lax.scan(body, state, start + jnp.arange(self.chunk_steps))
 
         key_spec = jax.eval_shape(lambda: jax.random.key(0))
         t0 = time.perf_counter()
@@ -87,20 +88,24 @@ class Collector:
 
     def sample(self, key: jax.Array, n: int) -> Transition:
         """Exactly ``n`` samples, flattened time-major to leading axis [n]: transitions
-        (hold 1), or held-action blocks (:func:`held_blocks`), collected until ``n`` of
-        them lie within one episode."""
+        (hold 1), or held-action blocks (:func:`held_blocks`), the first ``n`` of the
+        rollout's blocks that lie within one episode. Blocks are taken chunk by chunk
+        as the rollout goes (a chunk of whole blocks; the same samples as one long
+        rollout cut into blocks), so the rollout stops as soon as it holds ``n``."""
         if self.hold == 1:
             steps = math.ceil(n / self.num_envs)
             tr = self.collect(key, steps)
             return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:])[:n], tr)
-        blocks = math.ceil(n / self.num_envs)
-        while True:
-            samples = held_blocks(jax.device_get(self.collect(key, blocks * self.hold)),
-                                  self.hold)
-            got = samples.obs.shape[0]
-            if got >= n:
-                return jax.tree.map(lambda x: jnp.asarray(x[:n]), samples)
-            blocks = math.ceil(blocks * n / max(got, 1)) + 1
+        k_reset, k_act = jax.random.split(key)
+        state = self._reset(k_reset)
+        parts, got, start = [], 0, 0
+        while got < n:  # each chunk is whole blocks (see __init__)
+            state, tr = self._chunk(state, k_act, jnp.int32(start))
+            start += self.chunk_steps
+            parts.append(held_blocks(jax.device_get(tr), self.hold))
+            got += parts[-1].obs.shape[0]
+        self.env_steps += start * self.num_envs
+        return jax.tree.map(lambda *xs: jnp.asarray(np.concatenate(xs)[:n]), *parts)
 
 
 def held_blocks(tr: Transition, horizon: int) -> Transition:
