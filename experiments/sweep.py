@@ -35,6 +35,7 @@ import math
 import os
 import subprocess
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -258,7 +259,7 @@ def shield_rows(cells: dict) -> list[str]:
     return [*rows, ""]
 
 
-def _mean_ci(values) -> tuple[float, float]:
+def mean_ci(values) -> tuple[float, float]:
     from shrl_jax.run_files import ci95
 
     x = np.asarray(list(values), float)
@@ -279,7 +280,7 @@ def plot_figure3(cells: dict, envs, algos, path: Path, title: str) -> None:
                 continue
             m = cell["metrics"]
             for row, col in ((0, "episode_return"), (1, "episode_cost_continuous")):
-                x, mu, lo, hi = _binned(m, col)
+                x, mu, lo, hi = binned(m, col)
                 ax = axes[row, j]
                 ax.plot(x, mu, lw=1.4, label=algo)
                 ax.fill_between(x, lo, hi, alpha=0.2)
@@ -291,13 +292,14 @@ def plot_figure3(cells: dict, envs, algos, path: Path, title: str) -> None:
             axes[i, j].set_xlabel("env steps per seed")
             axes[i, j].grid(alpha=0.3)
     axes[0, 0].legend()
-    fig.suptitle(title)
+    # Wrapped to the figure's width: one task column is narrower than the title.
+    fig.suptitle(textwrap.fill(title, width=int(13 * fig.get_figwidth())))
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
-def _binned(m: dict, col: str, bins: int = 50):
+def binned(m: dict, col: str, bins: int = 50):
     """Per seed, the mean of `col` over episodes in each env-step bin; then mean and
     95% CI over seeds."""
     from shrl_jax.run_files import ci95
@@ -392,9 +394,9 @@ def write_report(out: Path, opts: dict, envs, algos, timings: dict, log=print,
             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for (env, algo), cell in cells.items():
         ps = cell["per_seed"].values()
-        r, r_ci = _mean_ci(p["return"] for p in ps)
-        c, c_ci = _mean_ci(p["cost"] for p in ps)
-        cc, cc_ci = _mean_ci(p["cost_continuous"] for p in ps)
+        r, r_ci = mean_ci(p["return"] for p in ps)
+        c, c_ci = mean_ci(p["cost"] for p in ps)
+        cc, cc_ci = mean_ci(p["cost_continuous"] for p in ps)
         neg = float(np.mean([p["negative_cost_fraction"] for p in ps]))
         final[(env, algo)] = {"return": r, "cost": c, "cost_continuous": cc}
         per = ", ".join(f"{p['return']:.0f}" for p in ps)

@@ -292,3 +292,61 @@ def test_ray_retries_a_cell_whose_worker_was_killed(tmp_path):
             for d in (out, ref))
     assert {k: v for k, v in a.items() if k.startswith("final_")} == {
         k: v for k, v in b.items() if k.startswith("final_")}
+
+
+# -------------------------------------------------------------- experiments.compare
+def _fake_cell(path: Path, argv: list[str], returns: list[float], costs: list[float],
+               intervened: float) -> None:
+    """A finished cell: two seeds, one episode each per value; a safety-layer log."""
+    from experiments import run as run_cli
+    from shrl_jax import configs
+
+    path.mkdir(parents=True)
+    cfg, _, _ = run_cli.parse(argv)
+    (path / "config.json").write_text(json.dumps(configs.to_dict(cfg)))
+    (path / "summary.json").write_text(json.dumps({"train_s": 120.0, "complete": True}))
+    rows = [("seed,env,env_steps,episode_return,episode_cost,episode_cost_continuous,"
+             "episode_length,wall_time_s")]
+    for s in (0, 1):
+        rows += [f"{s},0,{10 * (i + 1)},{r + s},0,{c},10,1"
+                 for i, (r, c) in enumerate(zip(returns, costs))]
+    (path / "metrics.csv").write_text("\n".join(rows) + "\n")
+    (path / "train_metrics.csv").write_text(
+        "seed,chunk,env_steps,safety/box_infeasible,safety/intervened,safety/margin\n"
+        f"0,1,10,0.1,{intervened},0\n1,1,10,0.3,{intervened},0\n")
+
+
+def test_compare_puts_the_variants_of_each_cell_side_by_side(tmp_path):
+    from experiments import compare
+
+    base = ["env=ball_run", "algo=safe_hiro"]
+    _fake_cell(tmp_path / "a" / "ball_run__safe_hiro", base, [1, 2, 3], [-1, 2, -1], 0.5)
+    _fake_cell(tmp_path / "b" / "ball_run__safe_hiro",
+               [*base, "safety.cost_model.horizon=30"], [5, 6, 7], [-1, -1, -1], 0.25)
+    assert compare.main([f"variants=one:{tmp_path / 'a'},two:{tmp_path / 'b'}",
+                         f"out={tmp_path / 'out'}"]) == 0
+    text = (tmp_path / "out" / "RESULTS.md").read_text()
+    assert (tmp_path / "out" / "comparison.png").stat().st_size > 0
+    # Last tenth of 3 episodes is the last one: returns 3 and 4 (seed 1 adds 1).
+    assert ("| one | (run defaults) | 4 ± 6 | 3, 4 | 0.0 ± 0.0 | -1.0 ± 0.0 | 100% | "
+            "50.0% | 20.0% | 0.0e+00 | 2 of 6 | 2.0 min |") in text
+    assert "| two | `safety.cost_model.horizon=30` | 8 ± 6 | 7, 8 |" in text
+    assert "0 of 6" in text
+
+
+def test_compare_bad_input_is_one_line(tmp_path):
+    from experiments import compare
+
+    (tmp_path / "a").mkdir()
+    for args, word in (
+        ([f"variants=a:{tmp_path / 'a'}", "out=x"], "at least two"),
+        ([f"variants=a:{tmp_path / 'a'},b", "out=x"], "not NAME:FOLDER"),
+        ([f"variants=a:{tmp_path / 'a'},b:{tmp_path / 'nope'}", "out=x"], "no folder"),
+        ([f"variants=a:{tmp_path / 'a'},a:{tmp_path / 'a'}", "out=x"], "repeat"),
+        ([f"variants=a:{tmp_path / 'a'},b:{tmp_path / 'a'}"], "out="),
+        ([f"variants=a:{tmp_path / 'a'},b:{tmp_path / 'a'}", "out=x", "envs=mars"], "mars"),
+        ([f"variants=a:{tmp_path / 'a'},b:{tmp_path / 'a'}", "out=x"], "no cell results"),
+    ):
+        with pytest.raises(SystemExit) as e:
+            compare.main(args)
+        assert word in str(e.value) and "\n" not in str(e.value)

@@ -147,13 +147,9 @@ def evaluate(
     ``mse_zero_action``: the MSE of predicting ``c' = c`` (the model's reference).
     An ensemble adds its spread sigma (:func:`_spread_figures`).
     """
-    g, b = jax.jit(model.apply)(params, data.obs)
+    g, b, sigma = jax.jit(model.apply_with_spread)(params, data.obs, data.action)
     pred = np.asarray(data.c + b + jnp.einsum("nka,na->nk", g, data.action), np.float64)
-    spread = (
-        np.asarray(jax.jit(model.spread)(params, data.obs, data.action), np.float64)
-        if model.members > 1
-        else None
-    )
+    spread = np.asarray(sigma, np.float64) if model.members > 1 else None
     c, c_next = np.asarray(data.c, np.float64), np.asarray(data.c_next, np.float64)
     g = np.asarray(g)
     out = []
