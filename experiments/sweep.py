@@ -56,7 +56,7 @@ DEFAULTS = {
     "out": "",
     "workers": 2,
     "budget": 1.0,
-    "cell_timeout": 3600,
+    "cell_timeout": 4 * 3600,
     "report": False,
     "backend": "local",
     "address": "",
@@ -71,7 +71,9 @@ DOCS = {
     "out": "sweep folder (default sweeps/<preset>)",
     "workers": "cells run side by side (backend=ray: the size of a private local cluster)",
     "budget": "multiplies every cell's env steps (the algorithm's run default for the task)",
-    "cell_timeout": "seconds after which a cell's run is killed (it can be resumed)",
+    "cell_timeout": "seconds after which a cell's run is killed (it can be resumed); a "
+                    "limit for a stuck cell, above the longest run default's time (Car "
+                    "Run's HIRO cells take over an hour on one busy core)",
     "report": "only rebuild figure3.png and RESULTS.md from the cells on disk",
     "backend": "where the cells run: local (this machine's cores) or ray (a Ray cluster)",
     "address": "backend=ray: auto or HOST:PORT of a running cluster (default: start a "
