@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import sys
-import textwrap
 import time
 from pathlib import Path
 
@@ -34,6 +33,8 @@ from experiments.sweep import (
     TITLES,
     binned,
     cell_dir,
+    finish_figure,
+    label_column,
     load_cell,
     mean_ci,
 )
@@ -166,18 +167,8 @@ def plot(cells: dict, variants: list[str], columns: list[tuple], path: Path,
                 x, mu, lo, hi = binned(cell["metrics"], col)
                 axes[row, j].plot(x, mu, lw=1.3, color=f"C{i}", label=v)
                 axes[row, j].fill_between(x, lo, hi, color=f"C{i}", alpha=0.18)
-        axes[0, j].set_title(f"{TITLES.get(env, env)}, {algo}")
-        axes[0, j].set_ylabel("episode return")
-        axes[1, j].set_ylabel("episode continuous cost")
-        axes[1, j].axhline(0.0, color="k", lw=0.8, ls="--")
-        for i in range(2):
-            axes[i, j].set_xlabel("env steps per seed")
-            axes[i, j].grid(alpha=0.3)
-    axes[0, 0].legend()
-    fig.suptitle(textwrap.fill(title, width=int(13 * fig.get_figwidth())))
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+        label_column(axes, j, f"{TITLES.get(env, env)}, {algo}")
+    finish_figure(fig, axes, path, title)
 
 
 def main(argv: list[str]) -> int:

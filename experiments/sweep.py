@@ -286,13 +286,24 @@ def plot_figure3(cells: dict, envs, algos, path: Path, title: str) -> None:
                 ax = axes[row, j]
                 ax.plot(x, mu, lw=1.4, label=algo)
                 ax.fill_between(x, lo, hi, alpha=0.2)
-        axes[0, j].set_title(TITLES.get(env, env))
-        axes[0, j].set_ylabel("episode return")
-        axes[1, j].set_ylabel("episode continuous cost")
-        axes[1, j].axhline(0.0, color="k", lw=0.8, ls="--")
-        for i in range(2):
-            axes[i, j].set_xlabel("env steps per seed")
-            axes[i, j].grid(alpha=0.3)
+        label_column(axes, j, TITLES.get(env, env))
+    finish_figure(fig, axes, path, title)
+
+
+def label_column(axes, j: int, title: str) -> None:
+    """Column j of a returns-above, continuous-costs-below figure: titles, labels, grid."""
+    axes[0, j].set_title(title)
+    axes[0, j].set_ylabel("episode return")
+    axes[1, j].set_ylabel("episode continuous cost")
+    axes[1, j].axhline(0.0, color="k", lw=0.8, ls="--")
+    for i in range(2):
+        axes[i, j].set_xlabel("env steps per seed")
+        axes[i, j].grid(alpha=0.3)
+
+
+def finish_figure(fig, axes, path: Path, title: str) -> None:
+    import matplotlib.pyplot as plt
+
     axes[0, 0].legend()
     # Wrapped to the figure's width: one task column is narrower than the title.
     fig.suptitle(textwrap.fill(title, width=int(13 * fig.get_figwidth())))
