@@ -18,7 +18,6 @@ line per variant, mean and 95% CI over seeds).
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
@@ -33,10 +32,11 @@ from experiments.sweep import (
     TITLES,
     binned,
     cell_dir,
+    cell_figures,
+    check_names,
     finish_figure,
     label_column,
     load_cell,
-    mean_ci,
 )
 
 DEFAULTS = {"variants": "", "out": "", "envs": ",".join(PAPER_ENVS), "algos": "",
@@ -68,44 +68,34 @@ def parse_variants(text: str) -> list[tuple[str, Path]]:
     return out
 
 
-def _flat(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 IGNORED = {"out", "resume", "overwrite", "wandb", "wandb_project", "keep_checkpoints",
            "seeds"}
 """Run options that say where and how a run was kept, not what it trained (and the
 number of seeds, which the per-seed returns show)."""
 
 
-def options(config: dict) -> list[str]:
-    """The `key=value` run options in which a cell's config.json differs from what
-    `experiments.run env=.. algo=.. preset=..` trains by default (keys a config written
-    before they existed lacks count as the default)."""
+def options(config) -> list[str]:
+    """The `key=value` run options in which a cell's config (its config.json, read back)
+    differs from what `experiments.run env=.. algo=.. preset=..` trains by default (keys
+    a config written before they existed lacks count as the default)."""
     from experiments import run as run_cli
     from shrl_jax import configs
 
-    default, _, _ = run_cli.parse([f"env={config['env']}", f"algo={config['algo']}",
-                                   f"preset={config['preset']}"])
-    base = _flat(json.loads(json.dumps(configs.to_dict(default))))  # tuples as lists
-    given = _flat(config)
-    return [f"{k}={given[k]}" for k in base
-            if k in given and k not in IGNORED and given[k] != base[k]]
+    default, _, _ = run_cli.parse([f"env={config.env}", f"algo={config.algo}",
+                                   f"preset={config.preset}"])
+    base, _ = configs.flatten(default)
+    given, _ = configs.flatten(config)
+
+    def word(value) -> str:  # a tuple as the run CLI takes it
+        return ",".join(map(str, value)) if isinstance(value, tuple) else str(value)
+
+    return [f"{k}={word(given[k])}" for k in base
+            if k not in IGNORED and given[k] != base[k]]
 
 
 def _summary(cell: dict) -> dict:
     ps = list(cell["per_seed"].values())
-    out = {}
-    for key in ("return", "cost", "cost_continuous"):
-        out[key] = mean_ci(p[key] for p in ps)
-    out["inside"] = float(np.mean([p["negative_cost_fraction"] for p in ps]))
-    out["per_seed"] = ", ".join(f"{p['return']:.0f}" for p in ps)
+    out = cell_figures(cell)
     for key in SHIELD_FIGURES:
         vals = [p[key] for p in ps if key in p]
         out[key] = float(np.mean(vals)) if vals else float("nan")
@@ -177,17 +167,10 @@ def main(argv: list[str]) -> int:
     if not opts["out"]:
         raise SystemExit("error: out= is required (the folder for RESULTS.md and the figure)")
     from shrl_jax.registry import ALGOS, env_names
+    from shrl_jax.run_files import read_config
 
-    envs = opts["envs"].split(",")
-    for env in envs:
-        if env not in env_names():
-            raise SystemExit(f"error: unknown env {env!r} in envs=; valid: "
-                             f"{', '.join(env_names())}")
-    algos = opts["algos"].split(",") if opts["algos"] else None
-    for algo in algos or ():
-        if algo not in ALGOS:
-            raise SystemExit(f"error: unknown algo {algo!r} in algos=; valid: "
-                             f"{', '.join(ALGOS)}")
+    envs = check_names("envs", opts["envs"], env_names())
+    algos = check_names("algos", opts["algos"], ALGOS) if opts["algos"] else None
     cells, configs, found = {}, {}, []
     for name, folder in variants:
         for env in envs:
@@ -197,7 +180,7 @@ def main(argv: list[str]) -> int:
                 if cell is None:
                     continue
                 cells[(name, env, algo)] = cell
-                configs[(name, env, algo)] = json.loads((path / "config.json").read_text())
+                configs[(name, env, algo)] = read_config(path)
                 if algo not in found:
                     found.append(algo)
     if not cells:

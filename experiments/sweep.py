@@ -261,6 +261,32 @@ def shield_rows(cells: dict) -> list[str]:
     return [*rows, ""]
 
 
+FINAL_FIGURES = ("return", "cost", "cost_continuous")
+"""A cell's final figures reported as mean and 95% CI over its seeds."""
+
+
+def cell_figures(cell: dict) -> dict:
+    """A cell's reported figures: (mean, 95% CI) over seeds of each FINAL_FIGURES key,
+    `inside` (the mean fraction of last-tenth episodes with continuous cost < 0) and
+    `per_seed` (each seed's final return, as text)."""
+    ps = list(cell["per_seed"].values())
+    out = {k: mean_ci(p[k] for p in ps) for k in FINAL_FIGURES}
+    out["inside"] = float(np.mean([p["negative_cost_fraction"] for p in ps]))
+    out["per_seed"] = ", ".join(f"{p['return']:.0f}" for p in ps)
+    return out
+
+
+def check_names(key: str, text: str, valid) -> list[str]:
+    """The comma-separated names of option `key` (e.g. envs=), each one of `valid`:
+    SystemExit with a one-line error naming the bad one and the valid choices."""
+    names = text.split(",")
+    for name in names:
+        if name not in valid:
+            raise SystemExit(f"error: unknown {key[:-1]} {name!r} in {key}=; "
+                             f"valid: {', '.join(valid)}")
+    return names
+
+
 def mean_ci(values) -> tuple[float, float]:
     from shrl_jax.run_files import ci95
 
@@ -407,12 +433,10 @@ def write_report(out: Path, opts: dict, envs, algos, timings: dict, log=print,
             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for (env, algo), cell in cells.items():
         ps = cell["per_seed"].values()
-        r, r_ci = mean_ci(p["return"] for p in ps)
-        c, c_ci = mean_ci(p["cost"] for p in ps)
-        cc, cc_ci = mean_ci(p["cost_continuous"] for p in ps)
-        neg = float(np.mean([p["negative_cost_fraction"] for p in ps]))
+        fig = cell_figures(cell)
+        (r, r_ci), (c, c_ci), (cc, cc_ci) = (fig[k] for k in FINAL_FIGURES)
+        neg, per = fig["inside"], fig["per_seed"]
         final[(env, algo)] = {"return": r, "cost": c, "cost_continuous": cc}
-        per = ", ".join(f"{p['return']:.0f}" for p in ps)
         eps = int(np.median([p["episodes"] for p in ps]))
         summ = cell["summary"]
         steps = int(cell["metrics"]["env_steps"].max())
@@ -473,10 +497,7 @@ def parse(argv: list[str]) -> tuple[dict, list[str]]:
         raise SystemExit(f"error: unknown preset {opts['preset']!r}; valid: "
                          f"{', '.join(PRESET_NAMES)}")
     for key, valid in (("algos", ALGOS), ("envs", env_names())):
-        for name in opts[key].split(","):
-            if name not in valid:
-                raise SystemExit(f"error: unknown {key[:-1]} {name!r} in {key}=; "
-                                 f"valid: {', '.join(valid)}")
+        check_names(key, opts[key], valid)
     for key in ("seeds", "workers", "cell_timeout", "cell_cores"):
         if opts[key] < 1:
             raise SystemExit(f"error: {key} must be at least 1, got {opts[key]}")
