@@ -41,7 +41,8 @@ def parse_overrides(argv: list[str], defaults: dict, docs: dict,
                     choices: dict | None = None, signed: tuple = ()) -> dict:
     """Parses `key=value` words over `defaults`; `help` prints every option and exits.
 
-    Numbers must not be negative, except for the keys in `signed`.
+    Numbers must not be negative, except for the keys in `signed` and those whose
+    default is negative (a policy's initial log-std).
     """
     cfg = dict(defaults)
     choices = choices or {}
@@ -58,7 +59,9 @@ def parse_overrides(argv: list[str], defaults: dict, docs: dict,
             raise SystemExit(f"error: unknown option {key!r}; valid: {', '.join(close)}")
         value = _convert(key, value, defaults[key])
         numeric = isinstance(value, (int, float)) and not isinstance(value, bool)
-        if numeric and value < 0 and key not in signed:
+        default = defaults[key]
+        signed_default = isinstance(default, (int, float)) and default < 0
+        if numeric and value < 0 and key not in signed and not signed_default:
             raise SystemExit(f"error: {key} must not be negative, got {value}")
         if isinstance(value, tuple) and any(v < 0 for v in value):
             raise SystemExit(f"error: {key} must not be negative, got {arg.partition('=')[2]}")

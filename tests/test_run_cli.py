@@ -333,6 +333,14 @@ def test_bad_input(argv, message):
     assert "\n" not in str(info.value)
 
 
+def test_an_option_with_a_negative_default_takes_negative_values():
+    cfg, _, _ = run_cli.parse(["algo=trpo_lag", "trpo_lag.init_log_std=-0.69",
+                               "trpo_lag.std_schedule=anneal"])
+    assert cfg.trpo_lag.init_log_std == -0.69 and cfg.trpo_lag.std_schedule == "anneal"
+    with pytest.raises(SystemExit, match="trpo_lag.final_std must not be negative"):
+        run_cli.parse(["algo=trpo_lag", "trpo_lag.final_std=-0.1"])
+
+
 def test_bad_input_in_a_subprocess_is_one_line():
     proc = _run(["env=car_rum"])
     assert proc.returncode == 1
