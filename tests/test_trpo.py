@@ -357,3 +357,77 @@ def test_no_key_reuse(bandit):
         states = jax.eval_shape(jax.vmap(trainer.init), seed_keys(BANDIT))
         # tracing checks both branches of the update cond
         jax.eval_shape(trainer.chunk, states, jnp.int32(0))
+
+
+# --------------------------------------------------------------------------------------
+# The "anneal" exploration schedule (the safety benchmark's), shared by every on-policy
+# algorithm through make_on_policy_train
+
+ANNEAL = RunConfig(
+    env="probe_bandit",
+    algo="trpo",
+    seeds=2,
+    num_envs=16,
+    steps=16 * (16 * 12 + 8),  # 12 complete rollouts, then half of one never learnt from
+    trpo=TRPOConfig(hidden=(16, 16), rollout_steps=16, std_schedule="anneal",
+                    init_log_std=float(np.log(0.5)), final_std=0.01),
+)
+
+
+def test_annealed_log_std_hand_values():
+    cfg = ANNEAL.trpo
+    stds = np.exp(np.asarray(on_policy.annealed_log_std(cfg, jnp.arange(5), 4)))
+    # the line from 0.5 (rollout 0) to 0.01 (after the last of 4 rollouts)
+    np.testing.assert_allclose(stds, [0.5, 0.3775, 0.255, 0.1325, 0.01], rtol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def annealed():
+    return _run(ANNEAL)
+
+
+def test_anneal_samples_with_the_scheduled_std_and_updates_from_it(annealed):
+    trainer, _, state, m = annealed
+    n_roll, k_total = ANNEAL.trpo.rollout_steps, 12
+    # after each update the std is the one its rollout was sampled with, moved by one
+    # step within the KL bound (|std ratio - 1| < ~0.1), not the previous rollout's
+    upd = _update_rows(m)
+    for seed in range(ANNEAL.seeds):
+        got = m["train/policy_std"][seed][upd[seed]]
+        want = 0.01 + 0.49 * (1.0 - np.arange(k_total) / k_total)
+        np.testing.assert_allclose(got, want, rtol=0.12)
+    # the half rollout after the last update: sampled with final_std by the policy the
+    # state still holds (no update since), so its stored log-probs are exactly that
+    # policy's with log-std log(0.01)
+    log_std = np.asarray(state.agent.policy["log_std"])
+    np.testing.assert_allclose(log_std, np.log(0.01), rtol=1e-6)
+    roll = state.rollout
+    for seed in range(ANNEAL.seeds):
+        policy = _seed(state.agent.policy, seed)
+        obs, act = roll.obs[seed, : n_roll // 2], roll.action[seed, : n_roll // 2]
+        mean, _ = trainer.algo.dist(policy, obs)
+        want = on_policy.gaussian_log_prob(mean, jnp.log(0.01), act)
+        np.testing.assert_allclose(np.asarray(roll.logp[seed, : n_roll // 2]),
+                                   np.asarray(want), rtol=1e-4, atol=1e-3)
+
+
+@pytest.mark.parametrize("algo", ["ppo", "trpo_lag", "ppo_lag", "cpo"])
+def test_anneal_traces_for_every_on_policy_algorithm(algo):
+    """Each algorithm's `with_policy` reaches its policy (tracing only)."""
+    from shrl_jax.registry import get_algo
+
+    spec = get_algo(algo)
+    sub = spec.config(hidden=(4,), rollout_steps=4, std_schedule="anneal")
+    cfg = RunConfig(env="probe_bandit", algo=algo, seeds=1, num_envs=8, steps=8 * 8,
+                    **{spec.name: sub})
+    trainer = make_train(cfg, make_env(cfg))
+    states = jax.eval_shape(jax.vmap(trainer.init), seed_keys(cfg))
+    out, _ = jax.eval_shape(trainer.chunk, states, jnp.int32(0))
+    assert jax.tree.structure(out) == jax.tree.structure(states)
+
+
+def test_unknown_std_schedule_is_a_one_line_error():
+    cfg = RunConfig(env="probe_bandit", algo="trpo", trpo=TRPOConfig(std_schedule="cosine"))
+    with pytest.raises(ValueError, match="trpo.std_schedule must be one of learned, anneal, "
+                                         "got 'cosine'"):
+        make_train(cfg, make_env(cfg))

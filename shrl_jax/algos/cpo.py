@@ -238,7 +238,8 @@ def make_train(loop: LoopConfig, cfg: CPOConfig, env, shield) -> Trainer:
         }
 
     return make_on_policy_train(
-        loop, env, shield, algo, algo.init, lambda a: a.policy, learn, UPDATE_METRICS
+        loop, env, shield, algo, algo.init, lambda a: a.policy,
+        lambda a, p: a.replace(policy=p), learn, UPDATE_METRICS
     )
 
 

@@ -149,7 +149,8 @@ def _make_train(base_cls, validate_base, update_metrics, name: str):
         metrics = (*update_metrics, "loss/cost_value", "train/cost_value_rejected",
                    "train/lagrange", "train/episode_cost")
         return make_on_policy_train(
-            loop, env, shield, algo, init, lambda a: a.base.policy, learn, metrics
+            loop, env, shield, algo, init, lambda a: a.base.policy,
+            lambda a, p: a.replace(base=a.base.replace(policy=p)), learn, metrics
         )
 
     def validate(loop: LoopConfig, cfg) -> None:

@@ -37,6 +37,10 @@ _LOG_2PI_E = math.log(2.0 * math.pi * math.e)
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
+STD_SCHEDULES = ("learned", "anneal")
+"""`OnPolicyConfig.std_schedule`'s choices."""
+
+
 @dataclasses.dataclass(frozen=True)
 class OnPolicyConfig:
     """The settings every on-policy algorithm has: networks, GAE, value fit, rollout."""
@@ -55,6 +59,14 @@ class OnPolicyConfig:
     """Minibatches per value epoch (each epoch shuffles the batch)."""
     init_log_std: float = -0.5
     """Initial log-std of the Gaussian policy (std 0.61, as Spinning Up)."""
+    std_schedule: str = "learned"
+    """The policy's exploration std: "learned" (a log-std trained with the policy, as
+    Spinning Up), or "anneal" (the safety benchmark's: before each rollout the std is set
+    to a line from exp(init_log_std) at the first rollout to final_std after the last,
+    `annealed_log_std`; an update still moves it, the next rollout resets it). The
+    benchmark's own start is init_log_std=-0.69 (std 0.5)."""
+    final_std: float = 0.01
+    """The std the "anneal" schedule ends at (the benchmark's 0.01)."""
     rollout_steps: int = 128
     """Trainer steps per rollout; a seed's batch is rollout_steps * num_envs samples."""
 
@@ -72,6 +84,11 @@ def validate_on_policy(c: OnPolicyConfig, prefix: str) -> None:
             raise ValueError(f"{prefix}.{name} must be in [0, 1], got {getattr(c, name)}")
     if c.value_lr <= 0.0:
         raise ValueError(f"{prefix}.value_lr must be positive, got {c.value_lr}")
+    if c.std_schedule not in STD_SCHEDULES:
+        raise ValueError(f"{prefix}.std_schedule must be one of {', '.join(STD_SCHEDULES)}, "
+                         f"got {c.std_schedule!r}")
+    if not c.final_std > 0.0:
+        raise ValueError(f"{prefix}.final_std must be positive, got {c.final_std}")
 
 
 def validate_loop(loop: LoopConfig, c: OnPolicyConfig, prefix: str) -> None:
@@ -87,6 +104,15 @@ def validate_loop(loop: LoopConfig, c: OnPolicyConfig, prefix: str) -> None:
             f"a rollout of {loop.num_envs * c.rollout_steps} transitions cannot be "
             f"split into {prefix}.value_minibatches = {c.value_minibatches} minibatches"
         )
+
+
+def annealed_log_std(cfg: OnPolicyConfig, rollout: jax.Array, rollouts: int) -> jax.Array:
+    """log of the "anneal" schedule's std for rollout k of K (0-based; k = K, the steps
+    after the last complete rollout, gets final_std): the line from exp(init_log_std)
+    at k = 0 to final_std at k = K."""
+    frac = 1.0 - rollout.astype(jnp.float32) / rollouts
+    std0 = math.exp(cfg.init_log_std)
+    return jnp.log(cfg.final_std + (std0 - cfg.final_std) * frac)
 
 
 # --------------------------------------------------------------------------------------
@@ -428,12 +454,16 @@ def make_on_policy_train(
     ac: GaussianActorCritic,
     init_agent: Callable[[jax.Array], Any],
     policy_of: Callable[[Any], dict],
+    with_policy: Callable[[Any, dict], Any],
     learn: Callable[[Any, Rollout, jax.Array], tuple[Any, dict]],
     update_metrics: tuple[str, ...],
 ) -> Trainer:
     """The trainer of an on-policy algorithm (with an enabled shield, its safe_ variant).
 
-    A trainer step samples a ~ pi (`policy_of(agent)`) in each of a seed's num_envs envs,
+    A trainer step samples a ~ pi (`policy_of(agent)`; with the "anneal" std schedule
+    its log-std first set to `annealed_log_std` of the step's rollout, through
+    `with_policy(agent, policy)`, so that the update starts from the policy that
+    sampled) in each of a seed's num_envs envs,
     executes shield.apply(obs, constraints, clip(a)) (the plain clip(a) with a disabled
     shield), and writes (obs, a, log pi(a), r, done, truncation, final_obs) into row
     t % rollout_steps of the seed's rollout arrays; on the last row `learn(agent,
@@ -444,6 +474,7 @@ def make_on_policy_train(
     """
     venv = wrap_for_training(env)
     n_envs, n_roll = loop.num_envs, ac.cfg.rollout_steps
+    n_rollouts = loop.iterations // n_roll  # complete ones; >= 1 (validate_loop)
     obs_size, act_size = env.observation_size, env.action_size
 
     def init(key: jax.Array) -> SeedState:
@@ -471,8 +502,13 @@ def make_on_policy_train(
         keys = jax.vmap(lambda k: jax.random.split(k, 3))(s.key)
         key, k_act, k_learn = keys[:, 0], keys[:, 1], keys[:, 2]
         obs = s.env.obs  # [seed, env, obs]
+        agent = s.agent
+        if ac.cfg.std_schedule == "anneal":
+            log_std = annealed_log_std(ac.cfg, t // n_roll, n_rollouts)
+            agent = jax.vmap(lambda a: with_policy(a, {
+                **policy_of(a), "log_std": jnp.full((act_size,), log_std)}))(agent)
         # ACT: a ~ pi(.|s), the raw sample; its log-prob is what the ratios use.
-        action, logp = jax.vmap(ac.sample)(jax.vmap(policy_of)(s.agent), obs, k_act)
+        action, logp = jax.vmap(ac.sample)(jax.vmap(policy_of)(agent), obs, k_act)
         # SAFETY LAYER (safe_*): execute a* = shield(clip(a)). Clipping first (the env
         # clips anyway) makes the correction the shield's change, not the clip's.
         executed, _, safety_m = shield.apply(
@@ -500,7 +536,7 @@ def make_on_policy_train(
             pos == n_roll - 1,
             lambda a, r, k: jax.vmap(learn)(a, r, k),
             lambda a, r, k: (a, zero_m),
-            s.agent,
+            agent,
             rollout,
             k_learn,
         )

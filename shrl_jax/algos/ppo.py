@@ -191,7 +191,8 @@ def make_train(loop: LoopConfig, cfg: PPOConfig, env, shield) -> Trainer:
         return agent, {**m, **batch_m, "train/updates": jnp.ones((), jnp.float32)}
 
     return make_on_policy_train(
-        loop, env, shield, algo, algo.init, lambda a: a.policy, learn, UPDATE_METRICS
+        loop, env, shield, algo, algo.init, lambda a: a.policy,
+        lambda a, p: a.replace(policy=p), learn, UPDATE_METRICS
     )
 
 
