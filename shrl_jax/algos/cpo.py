@@ -53,6 +53,12 @@ class CPOConfig(trpo.TRPOConfig, CostConfig):
     """CPO's settings: TRPO's (trust region, CG, line search, GAE, value fit) and the
     cost limit."""
 
+    max_kl: float = 0.001
+    """The trust region, a tenth of TRPO's: the top of the safety benchmark's CPO grid
+    (1e-4 to 1e-3). With TRPO's 0.01, a step moves the cost rate further than its
+    linearisation predicts and the episode cost settles above the limit (README,
+    "Safe-RL baselines")."""
+
 
 def cpo_dual(q, r, s, c, delta):
     """(lam, nu, case) of CPO's dual (paper, appendix 10.2) for q = g^T H^-1 g,
