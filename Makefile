@@ -7,10 +7,12 @@ REF_STAMP := $(VENV)/.installed-reference
 PEERS_STAMP := $(VENV)/.installed-peers
 RAY_STAMP := $(VENV)/.installed-ray
 WANDB_STAMP := $(VENV)/.installed-wandb
+FSRL_VENV := .venv-fsrl
+FSRL_STAMP := $(FSRL_VENV)/.installed
 # Compiled XLA programs are cached across runs and test sessions (see README, "Speed").
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.jax_cache
 
-.PHONY: setup ray wandb run test test-slow bench peers reference record-reference clean
+.PHONY: setup ray wandb run test test-slow bench peers peers-fsrl reference record-reference clean
 
 setup: $(STAMP)
 
@@ -70,8 +72,23 @@ $(PEERS_STAMP): $(REF_STAMP)
 	$(PY) -m pip install -q -e '.[test,gym,video,reference,peers]'
 	touch $(PEERS_STAMP)
 
-bench: $(PEERS_STAMP)
+# FSRL (TRPO-Lagrangian, PPO-Lagrangian, CPO: the peers of ours) in an environment of its
+# own: it needs numpy 1.x, tianshou 0.5 and wandb 0.14, which clash with the core install.
+# Its pins beyond FSRL's: setuptools < 81 and sentry-sdk < 2 (wandb 0.14 imports
+# pkg_resources and sentry_sdk.Hub); bullet-safety-gym 1.4.0 without deps as for `reference`.
+peers-fsrl: $(FSRL_STAMP)
+
+$(FSRL_STAMP):
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (set PYTHON=/path/to/python3.11)"; exit 1; }
+	test -x $(FSRL_VENV)/bin/python || $(PYTHON) -m venv $(FSRL_VENV)
+	$(FSRL_VENV)/bin/python -m pip install -q --upgrade pip
+	$(FSRL_VENV)/bin/python -m pip install -q torch==2.13.0 fast-safe-rl==0.1.0 \
+		tianshou==0.5.1 numpy==1.26.4 'setuptools>=77.0.3,<81' 'sentry-sdk<2' gymnasium==1.4.0 pybullet==3.2.7
+	$(FSRL_VENV)/bin/python -m pip install -q --no-deps bullet-safety-gym==1.4.0
+	touch $(FSRL_STAMP)
+
+bench: $(PEERS_STAMP) $(FSRL_STAMP)
 	$(PY) -m experiments.bench all
 
 clean:
-	rm -rf $(VENV) .jax_cache *.egg-info
+	rm -rf $(VENV) $(FSRL_VENV) .jax_cache *.egg-info

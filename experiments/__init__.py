@@ -34,7 +34,10 @@ def use_every_core() -> int:
     `--xla_force_host_platform_device_count` in XLA_FLAGS, by JAX_NUM_CPU_DEVICES or by
     `jax.config` wins. Returns the device count it set (0: it left the count alone).
     """
-    import jax
+    try:
+        import jax
+    except ImportError:  # a peer's own environment (.venv-fsrl) runs no JAX program
+        return 0
     from jax._src import xla_bridge
 
     if (

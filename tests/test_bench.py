@@ -17,6 +17,7 @@ from experiments.bench import (
     trainer_speed,
     trainers_tables,
 )
+from experiments.bench import fsrl_peers
 from experiments.bench import trainers as bench_trainers
 
 
@@ -227,6 +228,74 @@ def test_render_tables_and_verdicts():
     assert "| 0.90x | >= 1.8x: missed |" in text
     assert "400 us per seed-update at 1 seed (70 GFLOP/s, 70% of the peak" in text
     assert "1 of 4 measurements of ours" in text
+
+
+def test_render_fsrl_peer_rows_without_a_target():
+    runs = [
+        {"env_steps": 2000, "wall_s": 2.0, "ms_per_update": 150.0,
+         "ms_rest_per_step": 0.425, "disturbed": False}
+        for _ in range(3)
+    ]
+    res = {
+        "quick": True,
+        "algos": ["cpo"],
+        "have_peers": True,
+        "missing_peers": ["trpo"],
+        "peer_versions": {},
+        "load_average": [0.1, 0.1],
+        "wall_s": 60.0,
+        "matmul": {"error": "not measured"},
+        "ours": [_ours("cpo", 16, 1000.0)],
+        "peers": [{"peer": "cpo", "family": "fsrl", "env_id": "SafetyBallRun-v0",
+                   "n_envs": 20, "versions": {"fast-safe-rl": "0.1.0"}, "runs": runs}],
+    }
+    text = trainers_tables.render(res, "test machine")
+    # FSRL's CPO: 2,000 steps in 2 s; ours 16 x 1,000 env steps/s: 16x, no target set.
+    assert "| ball_run | cpo | 16,000 | FSRL CPO | 1,000 | 150.00 | 0.42 | 16.0x | none set |" in text
+    assert "FSRL peers (`experiments.bench.fsrl_peers`, in .venv-fsrl): fast-safe-rl 0.1.0" in text
+    assert "Not installed, so not measured: trpo" in text
+
+
+def test_fsrl_peers_copy_our_defaults():
+    from shrl_jax.algos.cpo import CPOConfig
+    from shrl_jax.algos.lagrangian import PPOLagConfig, TRPOLagConfig
+    from shrl_jax.registry import run_defaults
+
+    o = fsrl_peers.OURS
+    trpo, ppo, cpo = TRPOLagConfig(), PPOLagConfig(), CPOConfig()
+    assert o["hidden"] == trpo.hidden == ppo.hidden == cpo.hidden
+    assert (o["gamma"], o["gae_lambda"], o["value_lr"], o["value_epochs"]) == (
+        trpo.gamma, trpo.gae_lambda, trpo.value_lr, trpo.value_epochs)
+    # The trainer benchmark runs ours on ball_run in the bsg14 preset, the peers' version.
+    for algo in fsrl_peers.PEERS:
+        run = run_defaults(algo, "ball_run", "bsg14")
+        assert run[f"{algo}.cost_limit"] == o["cost_limit"]
+        assert run["num_envs"] * run[f"{algo}.rollout_steps"] == fsrl_peers.STEPS_PER_UPDATE
+    assert (o["trpo_max_kl"], o["cpo_max_kl"], o["damping"]) == (
+        trpo.max_kl, cpo.max_kl, cpo.damping)
+    assert (o["backtrack_iters"], o["backtrack_coef"]) == (
+        trpo.backtrack_iters, trpo.backtrack_coef)
+    assert (o["ppo_clip"], o["ppo_lr"], o["ppo_epochs"], o["ppo_minibatches"],
+            o["ppo_max_grad_norm"]) == (ppo.clip, ppo.policy_lr, ppo.policy_epochs,
+                                        ppo.policy_minibatches, ppo.max_grad_norm)
+
+
+def test_fsrl_peer_missing_is_an_error_not_a_crash(monkeypatch, tmp_path):
+    monkeypatch.setattr(peers, "FSRL_STAMP", tmp_path / "absent")
+    assert not peers.available("cpo")
+    r = peers.measure("cpo", "SafetyBallRun-v0", "0", threads=1, size=1, repeats=1)
+    assert r["error"] == "FSRL is not set up (make peers-fsrl)"
+
+
+@pytest.mark.skipif(not peers.available("cpo"), reason="FSRL (make peers-fsrl) is not set up")
+def test_fsrl_cpo_measures_in_its_own_environment():
+    r = peers.measure("cpo", "SafetyBallRun-v0", "0", threads=1, size=1, repeats=1,
+                      timeout=300)
+    assert "error" not in r, r
+    (run,) = r["runs"]
+    assert run["env_steps"] == r["steps_per_update"] == 2000 and run["updates"] == 1
+    assert 0 < run["update_s"] < run["wall_s"]
+    assert r["threads"] == 1 and r["versions"]["fast-safe-rl"] == "0.1.0"
 
 
 def test_best_matmul_prefers_clean_then_faster():

@@ -23,7 +23,9 @@ this process and of the whole machine, so the caller can discard disturbed repea
 process with taskset (`measure`), as it pins ours.
 
 The packages are optional (`pip install -e '.[peers]'`, or `make bench`); `available()` says
-whether they are installed, and nothing else in the project imports them.
+whether they are installed, and nothing else in the project imports them. `measure` also
+runs FSRL's TRPO-Lagrangian, PPO-Lagrangian and CPO (`experiments.bench.fsrl_peers`) in
+their own environment, .venv-fsrl (`make peers-fsrl`).
 """
 
 from __future__ import annotations
@@ -33,7 +35,15 @@ import os
 import sys
 import time
 
-PEERS = ("td3", "trpo")
+from experiments.bench import fsrl_peers
+from experiments.bench.report import ROOT
+
+SB3_PEERS = ("td3", "trpo")
+PEERS = SB3_PEERS + fsrl_peers.PEERS
+"""Every peer `measure` runs: SB3's in this environment, FSRL's in .venv-fsrl."""
+FSRL_PYTHON = ROOT / ".venv-fsrl" / "bin" / "python"
+FSRL_STAMP = ROOT / ".venv-fsrl" / ".installed"
+"""Written by `make peers-fsrl` once FSRL's environment is complete."""
 ENV_IDS = {"ball_run": "SafetyBallRun-v0", "car_run": "SafetyCarRun-v0"}
 PACKAGES = (
     "torch",
@@ -44,10 +54,15 @@ PACKAGES = (
 )
 
 
-def available() -> bool:
-    """True when torch, SB3, sb3-contrib and bullet-safety-gym can be imported."""
+def available(peer: str | None = None) -> bool:
+    """Whether `peer` can be measured (default: any peer): SB3's when torch, SB3,
+    sb3-contrib and bullet-safety-gym import here, FSRL's when .venv-fsrl is set up."""
     import importlib.util
 
+    if peer is None:
+        return any(available(p) for p in PEERS)
+    if peer in fsrl_peers.PEERS:
+        return FSRL_STAMP.exists() and FSRL_PYTHON.exists()
     return all(
         importlib.util.find_spec(m) is not None
         for m in ("torch", "stable_baselines3", "sb3_contrib", "bullet_safety_gym")
@@ -241,16 +256,19 @@ def measure(
 ) -> dict:
     """Runs one peer measurement in a fresh subprocess pinned with `taskset -c core`.
 
-    `size`: env steps per repeat (td3) or rollouts per repeat (trpo). Returns the JSON
-    dict of `measure_td3` / `measure_trpo`, or {"error": ...} on failure or timeout.
+    `size`: env steps per repeat (td3), rollouts per repeat (trpo) or collect-and-update
+    cycles per repeat (FSRL's, run by .venv-fsrl's Python). Returns the JSON dict of
+    `measure_td3` / `measure_trpo` / `fsrl_peers.measure`, or {"error": ...} on failure
+    or timeout.
     """
+    fsrl = peer in fsrl_peers.PEERS
     cmd = [
         "taskset",
         "-c",
         core,
-        sys.executable,
+        str(FSRL_PYTHON) if fsrl else sys.executable,
         "-m",
-        "experiments.bench.peers",
+        "experiments.bench.fsrl_peers" if fsrl else "experiments.bench.peers",
         f"peer={peer}",
         f"env_id={env_id}",
         f"size={size}",
@@ -264,6 +282,8 @@ def measure(
     }
     from experiments.bench.report import run_json
 
+    if fsrl and not available(peer):
+        return {"peer": peer, "env_id": env_id, "error": "FSRL is not set up (make peers-fsrl)"}
     result = run_json(cmd, env, timeout)
     if "error" in result:
         return {"peer": peer, "env_id": env_id, **result}
@@ -272,7 +292,7 @@ def measure(
 
 DEFAULTS = {"peer": "td3", "env_id": "SafetyBallRun-v0", "size": 0, "repeats": 3,
             "threads": 1, "seed": 0}
-DOCS = {"peer": f"which peer: {', '.join(PEERS)}", "env_id": "the reference's env id",
+DOCS = {"peer": f"which peer: {', '.join(SB3_PEERS)} (FSRL's: experiments.bench.fsrl_peers)", "env_id": "the reference's env id",
         "size": "td3: env steps per repeat; trpo: rollouts per repeat (0: the default)",
         "repeats": "timed repeats", "threads": "torch threads", "seed": "seed"}
 
@@ -281,8 +301,8 @@ def main(argv: list[str] | None = None) -> int:
     from experiments.cli import parse_overrides
 
     args = parse_overrides(sys.argv[1:] if argv is None else argv, DEFAULTS, DOCS,
-                           choices={"peer": PEERS})
-    if not available():
+                           choices={"peer": SB3_PEERS})
+    if not available(args["peer"]):
         print(
             "error: the peers are not installed (make peers)",
             file=sys.stderr,

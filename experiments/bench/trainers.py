@@ -11,6 +11,8 @@ the process's peak RSS; td3 and trpo (one per peer family) also at 16 seeds on 2
 simulated CPU devices (`XLA_FLAGS=--xla_force_host_platform_device_count=2`, both cores),
 td3 also on car_run. Beside them, in the same run: Stable-Baselines3's TD3 and
 sb3-contrib's TRPO on the pybullet reference (`experiments.bench.peers`; BallRun and CarRun),
+FSRL's TRPO-Lagrangian, PPO-Lagrangian and CPO beside ours (`experiments.bench.fsrl_peers`,
+in .venv-fsrl from `make peers-fsrl`; a peer that is not installed is named, not measured),
 the machine's float32 matmul rate at the updates' shapes and at 2048^3 (its peak), which
 the learners' FLOP/s are divided by (`experiments.bench.flops.flop_fraction`), and TD3's
 update timed alone (`experiments.bench.trainer_speed.td3_update_speed`).
@@ -282,25 +284,29 @@ def run(quick: bool, only: tuple[str, ...] = ()) -> dict:
     # from the persistent cache (compiling is most of a cold run).
     chunk = 2000
     have_peers = peers_mod.available()
-    td3_size, trpo_size = (500, 1) if quick else (1500, 2)
+    # Per repeat: TD3's env steps, TRPO's rollouts, FSRL's collect-and-update cycles.
+    peer_size = {"td3": 500, "trpo": 1} if quick else {"td3": 1500, "trpo": 2}
+    fsrl_size = 2 if quick else 3
+    measurable = [(q, e) for q, e in p["peers"] if peers_mod.available(q)]
+    missing = sorted({q for q, _ in p["peers"]} - {q for q, _ in measurable})
     load_start = os.getloadavg()[0]
     t_start = time.perf_counter()
     print(
         f"trainers: {len(p['ours'])} + {len(p['two_devices'])} runs of ours, "
-        f"{len(p['peers']) if have_peers else 0} of the peers",
+        f"{len(measurable)} of the peers"
+        + (f" ({', '.join(missing)} not installed)" if missing else ""),
         flush=True,
     )
 
     tasks = [lambda core: ("matmul", jobs.matmul(core))]
-    if have_peers:
-        for peer, env in p["peers"]:
-            size = td3_size if peer == "td3" else trpo_size
-            tasks.append(
-                lambda core, peer=peer, env=env, size=size: (
-                    "peer",
-                    jobs.peer(peer, peers_mod.ENV_IDS[env], size, repeats, core),
-                )
+    for peer, env in measurable:
+        size = peer_size.get(peer, fsrl_size)
+        tasks.append(
+            lambda core, peer=peer, env=env, size=size: (
+                "peer",
+                jobs.peer(peer, peers_mod.ENV_IDS[env], size, repeats, core),
             )
+        )
     for algo, env, seeds, dev in job_order(p["ours"]):
 
         def task(core, a=algo, e=env, s=seeds):
@@ -332,7 +338,8 @@ def run(quick: bool, only: tuple[str, ...] = ()) -> dict:
         quick=quick,
         algos=list(algos),
         have_peers=have_peers,
-        peer_versions=peers_mod.versions() if have_peers else {},
+        missing_peers=missing,
+        peer_versions=peers_mod.versions() if peers_mod.available("td3") else {},
         load_average=[load_start, os.getloadavg()[0]],
         wall_s=time.perf_counter() - t_start,
         cores=len(jobs.cores),

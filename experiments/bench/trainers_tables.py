@@ -7,7 +7,8 @@ from experiments.bench import peers as peers_mod
 from experiments.bench.flops import flop_fraction
 from experiments.bench.timing import summarize
 
-PEER_OF = {"td3": "td3", "hiro": "td3", "trpo": "trpo"}
+PEER_OF = {"td3": "td3", "hiro": "td3", "trpo": "trpo", "trpo_lag": "trpo_lag",
+           "ppo_lag": "ppo_lag", "cpo": "cpo"}
 """The peer each algorithm family is compared with (its safe_ variant shares it)."""
 TARGET = {"td3": 5.0, "trpo": 20.0}
 """Per seed-step speed-up over the peer that issue 7 asks for, at 16 seeds."""
@@ -58,7 +59,9 @@ def peer_rate(p: dict) -> tuple[float | None, bool, dict]:
     )
 
 
-PEER_LABEL = {"td3": "SB3 TD3", "trpo": "sb3-contrib TRPO"}
+PEER_LABEL = {"td3": "SB3 TD3", "trpo": "sb3-contrib TRPO",
+              "trpo_lag": "FSRL TRPO-Lagrangian", "ppo_lag": "FSRL PPO-Lagrangian",
+              "cpo": "FSRL CPO"}
 
 
 def peer_summary(p: dict) -> dict:
@@ -287,14 +290,16 @@ def render(res: dict, machine: str) -> str:
                 if not (mine and p and p["rate"]):
                     continue
                 speed = mine["env_steps_per_s"] / p["rate"]
-                target = TARGET[p["peer"]]
-                verdict = "met" if speed >= target else "missed"
+                target = TARGET.get(p["peer"])
+                verdict = (
+                    "none set" if target is None
+                    else f">= {target:.0f}x: " + ("met" if speed >= target else "missed")
+                )
                 lines.append(
                     f"| {env} | {algo} | "
                     f"{_fmt_rate(mine['env_steps_per_s'], mine['learn']['flagged'])} | "
                     + _peer_cells(p)
-                    + f" | {speed:.1f}x | >= {target:.0f}x: {verdict} | "
-                    f"{p['n_clean']}/{p['n']} |"
+                    + f" | {speed:.1f}x | {verdict} | {p['n_clean']}/{p['n']} |"
                 )
         for p in res["peers"]:
             if "error" in p:
@@ -321,6 +326,23 @@ def render(res: dict, machine: str) -> str:
             "value minibatch steps. Peer ms rest/step: env step, acting, replay and "
             "SB3's bookkeeping, per env step.",
         ]
+        fsrl = next((q for q in peers if q.get("family") == "fsrl"), None)
+        if fsrl:
+            lines += [
+                "",
+                "FSRL peers (`experiments.bench.fsrl_peers`, in .venv-fsrl): "
+                + ", ".join(f"{k} {x}" for k, x in fsrl.get("versions", {}).items())
+                + f"; one thread; [64,64]; {fsrl['n_envs']} envs, one episode each per "
+                "update (~2,048 steps, as ours); TRPO-Lag and CPO one natural-gradient "
+                "step on the whole batch and 10 full-batch critic steps, PPO-Lag 10 "
+                "epochs of 64-sample minibatches. Their ms rest/step: env, acting and "
+                "tianshou's buffers.",
+            ]
+        if res.get("missing_peers"):
+            lines.append(
+                "\nNot installed, so not measured: " + ", ".join(res["missing_peers"])
+                + " (`make peers` for SB3's, `make peers-fsrl` for FSRL's)."
+            )
     lines.append("")
 
     # DEVICES
