@@ -173,6 +173,8 @@ def test_constrained_algorithms_keep_the_cost_near_the_limit(constrained_run, pp
     assert np.all(rate < 0.5 * _cost_rate(ppo_run[2])), (algo, rate)
     if algo == "cpo":  # CPO's linearised constraint lands on the limit, not far below
         assert np.all(rate > 0.5 * LIMIT), rate
+        recovery = m["train/cpo_recovery"][upd]
+        np.testing.assert_array_equal(recovery, m["train/cpo_case"][upd] == cpo.RECOVERY)
     else:  # the multiplier rose while the cost was over the limit
         assert np.all(m["train/lagrange"][upd].reshape(2, -1).max(axis=1) > 0.1)
 

@@ -176,6 +176,9 @@ class CPO(trpo.TRPO):
                 jnp.float32
             ),
             "train/cpo_case": case.astype(jnp.float32),
+            # 1 on a recovery step: averaged, the fraction of updates that were recoveries
+            # (cpo_case's mean mixes the three codes).
+            "train/cpo_recovery": (case == RECOVERY).astype(jnp.float32),
             "train/entropy": jnp.mean(gaussian_entropy(new_policy["log_std"])),
             "train/policy_std": jnp.mean(jnp.exp(new_policy["log_std"])),
         }
@@ -190,6 +193,7 @@ UPDATE_METRICS = (
     "train/surrogate_gain",
     "train/backtracks",
     "train/cpo_case",
+    "train/cpo_recovery",
     "train/entropy",
     "train/policy_std",
     "train/value_mean",
