@@ -254,6 +254,7 @@ def test_render_fsrl_peer_rows_without_a_target():
     assert "| ball_run | cpo | 16,000 | FSRL CPO | 1,000 | 150.00 | 0.42 | 16.0x | none set |" in text
     assert "FSRL peers (`experiments.bench.fsrl_peers`, in .venv-fsrl): fast-safe-rl 0.1.0" in text
     assert "Not installed, so not measured: trpo" in text
+    assert "\nPeers: " not in text  # SB3's settings line only when an SB3 peer ran
 
 
 def test_fsrl_peers_copy_our_defaults():
@@ -326,7 +327,7 @@ def test_peer_rate_median_of_clean():
 
 
 @pytest.mark.skipif(
-    not peers.available(), reason="the peers (torch, SB3) are not installed"
+    not peers.available("td3"), reason="the peers (torch, SB3) are not installed"
 )
 def test_peer_td3_measures_in_a_pinned_subprocess():
     r = peers.measure(

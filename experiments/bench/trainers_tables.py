@@ -257,8 +257,9 @@ def render(res: dict, machine: str) -> str:
         "cache served XLA's part. XLA MiB/seed: the chunk program's argument, output and "
         "temporary buffers (replay buffer and rollout included) over the seeds; peak RSS: "
         "the whole process, compiler included. vs peer: our env steps/s over the "
-        "peer's (SB3 TD3 for the TD3 and HIRO families, sb3-contrib TRPO for TRPO's) on "
-        "BallRun, one peer process against this many seeds trained together.",
+        "peer's (SB3 TD3 for the TD3 and HIRO families, sb3-contrib TRPO for TRPO's, "
+        "FSRL's own TRPO-Lagrangian, PPO-Lagrangian and CPO for ours) on BallRun, one "
+        "peer process against this many seeds trained together.",
         "",
     ]
 
@@ -317,7 +318,8 @@ def render(res: dict, machine: str) -> str:
             p = peer_summary(q)
             lines.append(f"| {q['env_id']} | {_peer_cells(p)} | {p['n_clean']}/{p['n']} |")
         v = res.get("peer_versions") or {}
-        lines += [
+        sb3 = any(q.get("family") != "fsrl" for q in peers)
+        lines += [] if not sb3 else [
             "",
             "Peers: " + ", ".join(f"{k} {x}" for k, x in v.items()) + "; torch on "
             "1 thread, pinned to one core like ours; TD3 [64,64], batch 256, one "
