@@ -34,6 +34,8 @@ import os
 import sys
 import time
 
+from experiments.bench.report import importable, installed_versions
+
 PEERS = ("trpo_lag", "ppo_lag", "cpo")
 PACKAGES = ("torch", "fast-safe-rl", "tianshou", "bullet-safety-gym", "gymnasium", "numpy")
 STEPS_PER_UPDATE = 2048
@@ -61,25 +63,12 @@ OURS = {
 
 def available() -> bool:
     """True when FSRL and the reference envs can be imported (in .venv-fsrl)."""
-    import importlib.util
-
-    return all(
-        importlib.util.find_spec(m) is not None
-        for m in ("torch", "fsrl", "tianshou", "bullet_safety_gym")
-    )
+    return importable("torch", "fsrl", "tianshou", "bullet_safety_gym")
 
 
 def versions() -> dict:
     """Installed versions of the FSRL stack ({} when not installed)."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {}
-    for p in PACKAGES:
-        try:
-            out[p] = version(p)
-        except PackageNotFoundError:
-            pass
-    return out
+    return installed_versions(PACKAGES)
 
 
 def _make_agent(peer: str, env, seed: int, threads: int):

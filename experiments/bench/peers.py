@@ -36,7 +36,7 @@ import sys
 import time
 
 from experiments.bench import fsrl_peers
-from experiments.bench.report import ROOT
+from experiments.bench.report import ROOT, importable, installed_versions
 
 SB3_PEERS = ("td3", "trpo")
 PEERS = SB3_PEERS + fsrl_peers.PEERS
@@ -57,29 +57,16 @@ PACKAGES = (
 def available(peer: str | None = None) -> bool:
     """Whether `peer` can be measured (default: any peer): SB3's when torch, SB3,
     sb3-contrib and bullet-safety-gym import here, FSRL's when .venv-fsrl is set up."""
-    import importlib.util
-
     if peer is None:
         return any(available(p) for p in PEERS)
     if peer in fsrl_peers.PEERS:
         return FSRL_STAMP.exists() and FSRL_PYTHON.exists()
-    return all(
-        importlib.util.find_spec(m) is not None
-        for m in ("torch", "stable_baselines3", "sb3_contrib", "bullet_safety_gym")
-    )
+    return importable("torch", "stable_baselines3", "sb3_contrib", "bullet_safety_gym")
 
 
 def versions() -> dict:
     """Installed versions of the peer stack ({} when not installed)."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {}
-    for p in PACKAGES:
-        try:
-            out[p] = version(p)
-        except PackageNotFoundError:
-            pass
-    return out
+    return installed_versions(PACKAGES)
 
 
 def _ours_td3():

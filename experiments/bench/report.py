@@ -15,6 +15,26 @@ ROOT = Path(__file__).resolve().parents[2]
 BENCH_FILE = ROOT / "BENCHMARKS.md"
 
 
+def importable(*modules: str) -> bool:
+    """Whether every one of `modules` can be imported here (an optional peer's stack)."""
+    import importlib.util
+
+    return all(importlib.util.find_spec(m) is not None for m in modules)
+
+
+def installed_versions(packages) -> dict:
+    """{package: version} of those of `packages` that are installed here."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for p in packages:
+        try:
+            out[p] = version(p)
+        except PackageNotFoundError:
+            pass
+    return out
+
+
 def cores() -> list[int]:
     """The cores this process may run on."""
     return sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [0]
