@@ -247,12 +247,14 @@ def test_render_fsrl_peer_rows_without_a_target():
         "matmul": {"error": "not measured"},
         "ours": [_ours("cpo", 16, 1000.0)],
         "peers": [{"peer": "cpo", "family": "fsrl", "env_id": "SafetyBallRun-v0",
-                   "n_envs": 20, "versions": {"fast-safe-rl": "0.1.0"}, "runs": runs}],
+                   "n_envs": 20, "steps_per_update": 2000,
+                   "versions": {"fast-safe-rl": "0.1.0"}, "runs": runs}],
     }
     text = trainers_tables.render(res, "test machine")
     # FSRL's CPO: 2,000 steps in 2 s; ours 16 x 1,000 env steps/s: 16x, no target set.
     assert "| ball_run | cpo | 16,000 | FSRL CPO | 1,000 | 150.00 | 0.42 | 16.0x | none set |" in text
     assert "FSRL peers (`experiments.bench.fsrl_peers`, in .venv-fsrl): fast-safe-rl 0.1.0" in text
+    assert "20 envs, one episode each per update (2,000 steps; ours 2,048)" in text
     assert "Not installed, so not measured: trpo" in text
     assert "\nPeers: " not in text  # SB3's settings line only when an SB3 peer ran
 

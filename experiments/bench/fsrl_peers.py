@@ -15,7 +15,8 @@ project imports FSRL.
 
 Set up like ours (`OURS`, checked against our configs by tests/test_bench.py): [64, 64]
 networks (FSRL's are ReLU, ours tanh), gamma 0.99, GAE lambda 0.97, one thread, and the
-cost limit of our bsg14 preset (10), the version of the task both run in the benchmark. FSRL collects whole episodes, so each update takes one episode from each of
+cost limit of our bsg14 preset (10), the version of the task both run in the benchmark.
+FSRL collects whole episodes, so each update takes one episode from each of
 `round(2048 / episode length)` envs, the ~2,048 steps of our 16 envs x 128 steps. TRPO-Lag
 and CPO: one natural-gradient step on the whole batch per update (max KL 0.01 / 0.001, 10
 CG iterations, 10 backtracks by 0.8), then 10 full-batch critic steps (ours: 10 epochs of 8

@@ -249,6 +249,8 @@ def measure(
     or timeout.
     """
     fsrl = peer in fsrl_peers.PEERS
+    if fsrl and not available(peer):
+        return {"peer": peer, "env_id": env_id, "error": "FSRL is not set up (make peers-fsrl)"}
     cmd = [
         "taskset",
         "-c",
@@ -269,8 +271,6 @@ def measure(
     }
     from experiments.bench.report import run_json
 
-    if fsrl and not available(peer):
-        return {"peer": peer, "env_id": env_id, "error": "FSRL is not set up (make peers-fsrl)"}
     result = run_json(cmd, env, timeout)
     if "error" in result:
         return {"peer": peer, "env_id": env_id, **result}
@@ -279,7 +279,8 @@ def measure(
 
 DEFAULTS = {"peer": "td3", "env_id": "SafetyBallRun-v0", "size": 0, "repeats": 3,
             "threads": 1, "seed": 0}
-DOCS = {"peer": f"which peer: {', '.join(SB3_PEERS)} (FSRL's: experiments.bench.fsrl_peers)", "env_id": "the reference's env id",
+DOCS = {"peer": f"which peer: {', '.join(SB3_PEERS)} (FSRL's: experiments.bench.fsrl_peers)",
+        "env_id": "the reference's env id",
         "size": "td3: env steps per repeat; trpo: rollouts per repeat (0: the default)",
         "repeats": "timed repeats", "threads": "torch threads", "seed": "seed"}
 

@@ -335,7 +335,7 @@ def render(res: dict, machine: str) -> str:
                 "FSRL peers (`experiments.bench.fsrl_peers`, in .venv-fsrl): "
                 + ", ".join(f"{k} {x}" for k, x in fsrl.get("versions", {}).items())
                 + f"; one thread; [64,64]; {fsrl['n_envs']} envs, one episode each per "
-                "update (~2,048 steps, as ours); TRPO-Lag and CPO one natural-gradient "
+                f"update ({fsrl['steps_per_update']:,} steps; ours 2,048); TRPO-Lag and CPO one natural-gradient "
                 "step on the whole batch and 10 full-batch critic steps, PPO-Lag 10 "
                 "epochs of 64-sample minibatches. Their ms rest/step: env, acting and "
                 "tianshou's buffers.",
