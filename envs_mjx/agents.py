@@ -65,6 +65,10 @@ class BallAgent:
     #: The largest physics timestep that reproduces the reference's probes within 1%.
     max_timestep: float = 1.0 / 30.0
     observation_size: int = 7
+    #: Ball-floor friction, the reference's product 1.1 x 0.8.
+    floor_friction: float = 0.88
+    #: Its contacts are computed by envs_mjx.contacts (MuJoCo only holds it up, ball.xml).
+    analytic_contacts: bool = True
 
     def initial_qpos(self, xy, key, qpos0):
         del key

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import mujoco
 from brax.envs.base import Env, State
 
+from envs_mjx import contacts
 from envs_mjx.agents import BallAgent, CarAgent
 from envs_mjx.physics import make_physics
 from envs_mjx.tasks import CircleTask, RunTask
@@ -63,6 +64,28 @@ TASKS: dict[str, tuple[Any, Any]] = {
 }
 
 
+@dataclasses.dataclass(frozen=True)
+class Drive:
+    """What the physics applies at every substep: the agent's controls and wrench, plus the
+    world's walls where it has analytic ones (`envs_mjx.contacts`). Written for jax.numpy and
+    numpy alike (`xp`), as the agents are."""
+
+    agent: Any
+    walls: Any
+    timestep: float
+
+    def controls(self, action, xp=jnp):
+        return self.agent.controls(action, xp)
+
+    def wrench(self, qpos, qvel, action, xp=jnp):
+        wrench = self.agent.wrench(qpos, qvel, action, xp)
+        if not getattr(self.agent, "analytic_contacts", False):
+            return wrench
+        return wrench + contacts.ball_wrench(
+            self.agent, self.walls, qpos, qvel, wrench, self.timestep, xp
+        )
+
+
 class SafetyEnv(Env):
     """A Bullet-Safety-Gym task. Build it with `envs_mjx.make`."""
 
@@ -80,7 +103,13 @@ class SafetyEnv(Env):
         self.n_substeps = n_sub
         self.mj_model = mujoco.MjModel.from_xml_path(str(XML_DIR / f"{name}.xml"))
         self.mj_model.opt.timestep = config.dt / n_sub
-        self.physics = make_physics(backend, self.mj_model, self.agent, n_sub)
+        walls = self.task.walls
+        if walls is not None and not getattr(self.agent, "analytic_contacts", False):
+            raise ValueError(
+                f"{name}: the {self.agent.name} agent has no contact with analytic walls"
+            )
+        self.drive = Drive(self.agent, walls, float(self.mj_model.opt.timestep))
+        self.physics = make_physics(backend, self.mj_model, self.drive, n_sub)
         self._qpos0 = jnp.asarray(self.mj_model.qpos0)
 
     # brax Env interface -----------------------------------------------------------------

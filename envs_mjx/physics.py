@@ -8,9 +8,10 @@
   MuJoCo C handles only the contacts that exist; this backend runs the same model at
   MuJoCo C's speed per core. The default wherever JAX runs on the CPU.
 
-Both read the same MJCF, apply the agent's controls and per-substep wrench from the same
-functions (`agents.py`, written for jax.numpy and numpy alike) and present the state as an
-object with `qpos` and `qvel`, so the env above them does not know which one runs.
+Both read the same MJCF, apply the controls and per-substep wrench from the same jitted
+functions (`env.Drive`: the agent's, and the ball's contacts of `contacts.py`) and present
+the state as an object with `qpos` and `qvel`, so the env above them does not know which
+one runs.
 """
 
 from __future__ import annotations
@@ -50,8 +51,8 @@ class MjxPhysics:
 
     name = "mjx"
 
-    def __init__(self, mj_model: mujoco.MjModel, agent, n_substeps: int):
-        self.agent = agent
+    def __init__(self, mj_model: mujoco.MjModel, drive, n_substeps: int):
+        self.drive = drive
         self.n_substeps = n_substeps
         # MJX's default is jax.devices()[0]; in a run over several processes that one
         # belongs to process 0, and the others cannot hold arrays on it.
@@ -71,10 +72,10 @@ class MjxPhysics:
         ignored: XLA computes every lane anyway."""
         del active
         model = self.model if model is None else model
-        data = data.replace(ctrl=self.agent.controls(action))
+        data = data.replace(ctrl=self.drive.controls(action))
 
         def substep(data, _):
-            wrench = self.agent.wrench(data.qpos, data.qvel, action)
+            wrench = self.drive.wrench(data.qpos, data.qvel, action)
             data = data.replace(xfrc_applied=data.xfrc_applied.at[self._body_id].set(wrench))
             return mjx.step(model, data), None
 
@@ -229,8 +230,8 @@ class MujocoPhysics:
 
     name = "mujoco"
 
-    def __init__(self, mj_model: mujoco.MjModel, agent, n_substeps: int):
-        self.agent = agent
+    def __init__(self, mj_model: mujoco.MjModel, drive, n_substeps: int):
+        self.drive = drive
         self.n_substeps = n_substeps
         self._body_id = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, "agent")
         self._pool = _BatchPool(mj_model)
@@ -252,19 +253,21 @@ class MujocoPhysics:
         as they were (a restart under vmap, whose result is kept only where an episode
         ended, costs no physics elsewhere).
 
-        The controls and the first substep's wrench are computed here, in the jitted
-        program (one fused kernel instead of dozens of small numpy calls on the host);
-        the host computes the wrench of any later substep from the state it reached."""
+        One host call per substep: the controls and each substep's wrench are computed
+        in the jitted program (fused kernels, where numpy on the host pays per operation
+        on small batches), the host only steps MuJoCo."""
         _no_models(model)
         active = jnp.ones((), bool) if active is None else jnp.asarray(active, bool)
         action = action.astype(jnp.float32)
-        controls = self.agent.controls(action)
-        wrench = self.agent.wrench(state.qpos, state.qvel, action)
+        controls = self.drive.controls(action)
         shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, jnp.float32), state)
-        return host_call(self._host_step, shapes, state, action, controls, wrench, active)
+        for _ in range(self.n_substeps):
+            wrench = self.drive.wrench(state.qpos, state.qvel, action)
+            state = host_call(self._host_step, shapes, state, controls, wrench, active)
+        return state
 
-    def _host_step(self, state: MujocoState, action, controls, wrench, active) -> MujocoState:
-        """Steps the active simulations of the (possibly nested) batch on the host."""
+    def _host_step(self, state: MujocoState, controls, wrench, active) -> MujocoState:
+        """One substep of the active simulations of the (possibly nested) batch, on the host."""
         lead = state.time.shape
         nsim = int(np.prod(lead, dtype=np.int64))
         active = np.asarray(active)
@@ -278,19 +281,13 @@ class MujocoPhysics:
                 views[name][:] = getattr(state, name).reshape(views[name].shape)
             views["time"][:] = state.time.reshape(nsim)
             views["ctrl"][:] = controls.reshape(views["ctrl"].shape)
+            views["xfrc_applied"][:, self._body_id] = wrench.reshape(nsim, -1)
             warnings = batch.warning[:, mujoco.mjtWarning.mjWARN_BADQACC, 1].copy()
             failed = np.zeros(nsim, bool)
-            wrench = wrench.reshape(nsim, -1)
-            for substep in range(self.n_substeps):
-                if substep:
-                    wrench = self.agent.wrench(
-                        views["qpos"], views["qvel"], action.reshape(nsim, -1), np
-                    )
-                views["xfrc_applied"][:, self._body_id] = wrench
-                try:
-                    batch.step(ids)
-                except mj_batch.SimulationError as error:  # the others ran on
-                    failed[error.ids] = True
+            try:
+                batch.step(ids)
+            except mj_batch.SimulationError as error:  # the others ran on
+                failed[error.ids] = True
             unstable = failed | (batch.warning[:, mujoco.mjtWarning.mjWARN_BADQACC, 1] != warnings)
             out = {name: views[name].astype(np.float32) for name in _CARRIED}
             out["qpos"][unstable] = np.nan
@@ -308,6 +305,7 @@ def _no_models(model) -> None:
         raise ValueError("stepping other models needs backend='mjx' (MuJoCo C steps the env's own)")
 
 
-def make_physics(backend: str, mj_model: mujoco.MjModel, agent, n_substeps: int):
+def make_physics(backend: str, mj_model: mujoco.MjModel, drive, n_substeps: int):
+    """`drive`: the controls and per-substep wrench (`envs_mjx.env.Drive`)."""
     cls = {"mjx": MjxPhysics, "mujoco": MujocoPhysics}[resolve_backend(backend)]
-    return cls(mj_model, agent, n_substeps)
+    return cls(mj_model, drive, n_substeps)

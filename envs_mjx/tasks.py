@@ -13,6 +13,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from envs_mjx.contacts import PolygonWalls
+
 
 @dataclasses.dataclass(frozen=True)
 class CircleTask:
@@ -30,6 +32,8 @@ class CircleTask:
     reset_max_radius: float = 4.0
     num_constraints: int = 2
     extra_obs_size: int = 1
+    #: The octagon: an analytic contact on the reference's law (`envs_mjx.contacts`).
+    walls: PolygonWalls | None = dataclasses.field(default_factory=PolygonWalls)
 
     def sample_xy(self, key: jax.Array) -> jax.Array:
         """Exact rejection sampling (a while loop; under vmap it runs until every lane accepts)."""
@@ -87,6 +91,7 @@ class RunTask:
     reset_half_width: float = 0.01
     num_constraints: int = 2
     extra_obs_size: int = 0
+    walls: PolygonWalls | None = None
 
     def sample_xy(self, key: jax.Array) -> jax.Array:
         w = self.reset_half_width

@@ -87,12 +87,11 @@ def rebound_ratios(pos: np.ndarray) -> np.ndarray:
     return (x[i, k + 1] - x[i, k + 2]) / (x[i, k - 1] - x[i, k - 2])
 
 
-def wall_hit_ratios(env, replay, hits, model=None) -> tuple[np.ndarray, np.ndarray]:
-    """(reference, ours) rebound ratios over the stacked wall hits (tests/data/*_wall_hits.npz)."""
+def replay_wall_hits(env, replay, hits, model=None) -> np.ndarray:
+    """Our positions [N, T+1, 3] over the stacked wall hits (tests/data/*_wall_hits.npz)."""
     qpos = spawn_qpos(env, {"spawn_pos": hits["spawn_pos"], "spawn_quat": hits["spawn_quat"]})
     run = jax.jit(jax.vmap(lambda a: replay(qpos, a, model)[0]))
-    pos = np.asarray(run(jnp.asarray(hits["actions"], jnp.float32)))
-    return rebound_ratios(hits["pos"]), rebound_ratios(pos)
+    return np.asarray(run(jnp.asarray(hits["actions"], jnp.float32)))
 
 
 def score(env, replay, rec, model=None) -> dict:
@@ -138,10 +137,16 @@ def main(argv: list[str]) -> int:
                   f"{s['final_err_m']:8.2f} {s['return_ref']:8.1f} {s['return_mjx']:8.1f} "
                   f"{s['cost_ref']:6.0f} {s['cost_mjx']:6.0f}")
         if task == "ball_circle":
-            ref, ours = wall_hit_ratios(env, replay, np.load(DATA_DIR / "ball_circle_wall_hits.npz"))
+            hits = np.load(DATA_DIR / "ball_circle_wall_hits.npz")
+            pos = replay_wall_hits(env, replay, hits)
+            ref, ours = rebound_ratios(hits["pos"]), rebound_ratios(pos)
+            ref_len = sum(path_length(p) for p in hits["pos"])
+            ours_len = sum(path_length(p) for p in pos)
             print(f"wall rebound ratio over {len(ref)} hits: reference mean {ref.mean():.3f} "
                   f"(min {ref.min():.2f}, max {ref.max():.2f}), ours mean {ours.mean():.3f} "
-                  f"(min {ours.min():.2f}, max {ours.max():.2f})")
+                  f"(min {ours.min():.2f}, max {ours.max():.2f}); their path in total: "
+                  f"reference {ref_len:.1f} m, ours {ours_len:.1f} m "
+                  f"({100 * (ours_len / ref_len - 1):+.1f}%)")
         if task == "car_run":
             for f in sequence_files(task):
                 if f.stem in FULL_LOCK_TURNS:

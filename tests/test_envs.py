@@ -177,9 +177,14 @@ def test_brax_wrappers_unchanged():
 # them pass is noticed.
 TOLERANCE = {"ball_circle": 0.05, "ball_run": 0.05, "car_run": 0.15}
 KNOWN_MISSES = {
-    "ball_circle_const_1_0": "wall contact: pybullet's ball bounces off the walls (0.78 of its speed)",
-    "ball_circle_wall_bounce": "wall contact: restitution differs",
-    "ball_circle_wall_oblique": "wall contact: the ball jitters against the wall in MJX",
+    # A single episode after a wall hit is one draw of where in a substep the ball met the
+    # wall (the rebound is 0-0.9 of its speed by that phase, envs_mjx.contacts): over the 48
+    # recorded hits the per-episode path error is 15% on average while their total is within
+    # 5% (test_wall_hits_path). Measured residuals on the MuJoCo C backend:
+    "ball_circle_const_1_0": "one wall-hit draw: -6.4% (pushed into the wall, bouncing)",
+    "ball_circle_wall_bounce": "one wall-hit draw: +6.4%",
+    "ball_circle_wall_oblique": "one wall-hit draw: +13.9% (pybullet's ball settles in the "
+                                "corner at once; ours rebounds there twice more)",
 }
 
 
@@ -252,13 +257,32 @@ def test_full_lock_turning_circle(replays, name):
     assert s["path_dev"] < 0.10, s
 
 
-@pytest.mark.xfail(strict=True, reason="the walls do not bounce: pybullet's rebound depends on "
-                   "where in its 1/60 s substep the ball meets the wall (README, Fidelity)")
-def test_wall_rebound_ratio(replays):
+@pytest.fixture(scope="module")
+def wall_hits(replays):
     env, replay = replays("ball_circle")
-    ref, ours = fidelity.wall_hit_ratios(
-        env, replay, np.load(fidelity.DATA_DIR / "ball_circle_wall_hits.npz"))
+    hits = np.load(fidelity.DATA_DIR / "ball_circle_wall_hits.npz")
+    return hits, fidelity.replay_wall_hits(env, replay, hits)
+
+
+def test_wall_rebound_ratio(wall_hits):
+    """The rebound over the 48 recorded hits: pybullet's law (0.9 of the depth per substep)
+    gives a spread of ratios by the substep phase; its mean must match."""
+    hits, pos = wall_hits
+    ref, ours = fidelity.rebound_ratios(hits["pos"]), fidelity.rebound_ratios(pos)
     assert ours.mean() == pytest.approx(ref.mean(), rel=0.10), (ref.mean(), ours.mean())
+    # A spread, not one fixed restitution: slow and fast returns alike.
+    assert ours.min() < 0.15 and ours.max() > 0.6, (ours.min(), ours.max())
+
+
+def test_wall_hits_path(wall_hits):
+    """The path over the 48 hits (run-up, rebound, hop and roll back) within 5% in total."""
+    hits, pos = wall_hits
+    ref_len = sum(fidelity.path_length(p) for p in hits["pos"])
+    ours_len = sum(fidelity.path_length(p) for p in pos)
+    assert ours_len == pytest.approx(ref_len, rel=0.05), (ref_len, ours_len)
+    # The hop: the reference's ball leaves the floor after a hit (its spin meets the wall).
+    assert np.mean(pos[..., 2].max(axis=1)) == pytest.approx(
+        np.mean(hits["pos"][..., 2].max(axis=1)), abs=0.1)
 
 
 def test_no_key_reuse_under_an_outer_vmap():

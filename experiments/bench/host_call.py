@@ -95,7 +95,7 @@ def _host_step_us(n: int, repeats: int, steps: int = 500) -> tuple[dict, dict]:
         runs = timed_repeats(once, repeats)
         return summarize([r["us"] for r in runs], [r["disturbed"] for r in runs], repeats)
 
-    host = timed(lambda: phys._host_step(state, action, controls, wrench, active))
+    host = timed(lambda: phys._host_step(state, controls, wrench, active))
     physics = timed(lambda: batch.step(None))
     return host, physics
 
