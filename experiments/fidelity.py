@@ -29,8 +29,9 @@ FULL_LOCK_TURNS = ("car_run_turn_m1_p1", "car_run_turn_m1_m1", "car_run_turn_p1_
 
 def sequence_files(task: str) -> list[Path]:
     files = sorted(Path(p) for p in glob.glob(str(DATA_DIR / f"{task}_*.npz")))
-    # Not single episodes from a fresh env: the resets, the carry-over and the stacked wall hits.
-    skip = ("_resets", "_wall_hits")
+    # Not single episodes from a fresh env: the resets, the carry-over and the stacked
+    # episodes (wall hits, jitter).
+    skip = ("_resets", "_wall_hits", "_jitter")
     return [f for f in files if not f.stem.endswith(skip) and "carryover" not in f.stem]
 
 
@@ -87,11 +88,11 @@ def rebound_ratios(pos: np.ndarray) -> np.ndarray:
     return (x[i, k + 1] - x[i, k + 2]) / (x[i, k - 1] - x[i, k - 2])
 
 
-def replay_wall_hits(env, replay, hits, model=None) -> np.ndarray:
-    """Our positions [N, T+1, 3] over the stacked wall hits (tests/data/*_wall_hits.npz)."""
-    qpos = spawn_qpos(env, {"spawn_pos": hits["spawn_pos"], "spawn_quat": hits["spawn_quat"]})
-    run = jax.jit(jax.vmap(lambda a: replay(qpos, a, model)[0]))
-    return np.asarray(run(jnp.asarray(hits["actions"], jnp.float32)))
+def replay_stacked(env, replay, stacked, model=None) -> np.ndarray:
+    """Our positions [N, T+1, 3] over stacked episodes from one spawn (tests/data:
+    ball_circle_wall_hits.npz, car_run_jitter.npz)."""
+    run = jax.jit(jax.vmap(lambda a: replay(spawn_qpos(env, stacked), a, model)[0]))
+    return np.asarray(run(jnp.asarray(stacked["actions"], jnp.float32)))
 
 
 def score(env, replay, rec, model=None) -> dict:
@@ -138,7 +139,7 @@ def main(argv: list[str]) -> int:
                   f"{s['cost_ref']:6.0f} {s['cost_mjx']:6.0f}")
         if task == "ball_circle":
             hits = np.load(DATA_DIR / "ball_circle_wall_hits.npz")
-            pos = replay_wall_hits(env, replay, hits)
+            pos = replay_stacked(env, replay, hits)
             ref, ours = rebound_ratios(hits["pos"]), rebound_ratios(pos)
             ref_len = sum(path_length(p) for p in hits["pos"])
             ours_len = sum(path_length(p) for p in pos)
@@ -148,6 +149,13 @@ def main(argv: list[str]) -> int:
                   f"reference {ref_len:.1f} m, ours {ours_len:.1f} m "
                   f"({100 * (ours_len / ref_len - 1):+.1f}%)")
         if task == "car_run":
+            jitter = np.load(DATA_DIR / "car_run_jitter.npz")
+            pos = replay_stacked(env, replay, jitter)
+            for label, rows in (("uniform", slice(0, 12)), ("throttle -0.6 + noise", slice(12, 24))):
+                ref_len = sum(path_length(p) for p in jitter["pos"][rows])
+                ours_len = sum(path_length(p) for p in pos[rows])
+                print(f"jittery actions, {label} (12 episodes): path in total reference "
+                      f"{ref_len:.1f} m, ours {ours_len:.1f} m ({100 * (ours_len / ref_len - 1):+.1f}%)")
             for f in sequence_files(task):
                 if f.stem in FULL_LOCK_TURNS:
                     rec = np.load(f)

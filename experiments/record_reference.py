@@ -41,6 +41,9 @@ WALL_HIT_PUSH = (12, 20)
 WALL_HIT_STEPS = 60
 WALL_HIT_U = 24
 SINE_PERIOD_S = 2.5  # ball sinusoid period (seconds)
+# Car Run under jittery actions: CAR_JITTER episodes of uniform random actions (half of them
+# around a steady throttle, as a noisy policy drives), reset seed 0, the full 200 steps.
+CAR_JITTER = 24
 
 
 def const(a, T):
@@ -155,13 +158,27 @@ def wall_hit_actions():
     return np.stack(rows)
 
 
-def record_wall_hits() -> dict:
-    """Many short Ball Circle episodes (reset seed 0) that hit the wall once: stacked arrays."""
-    acts = wall_hit_actions()
-    eps = [ref.record(TASKS["ball_circle"], a, 0) for a in acts]
+def car_jitter_actions():
+    """[CAR_JITTER, 200, 2]: half uniform in [-1, 1]^2 (default_rng(300 + i)); half a
+    throttle of -0.6 + U(-0.4, 0.4) with steering U(-1, 1) (default_rng(400 + i))."""
+    T, half = EPISODE_STEPS["car_run"], CAR_JITTER // 2
+    rows = [uniform(T, 300 + i) for i in range(half)]
+    for i in range(CAR_JITTER - half):
+        a = np.random.default_rng(400 + i).uniform(-1.0, 1.0, size=(T, 2))
+        a[:, 0] = -0.6 + 0.4 * a[:, 0]
+        rows.append(a)
+    return np.stack(rows)
+
+
+def record_stacked(task: str, actions: np.ndarray) -> dict:
+    """Episodes of one task from the same reset (seed 0), one per action row: stacked arrays
+    (the spawn state, the same for all, once)."""
+    eps = [ref.record(TASKS[task], a, 0) for a in actions]
     out = {k: np.stack([e[k] for e in eps]) for k in ("pos", "vel", "ang_vel", "actions")}
-    for k in ("spawn_pos", "spawn_quat", "env_id", "dt", "seed", "physics_dt", "substeps"):
-        out[k] = eps[0][k]
+    for k in ("spawn_pos", "spawn_quat", "spawn_motor_qpos", "motor_joint_names", "env_id",
+              "dt", "seed", "physics_dt", "substeps"):
+        if k in eps[0]:
+            out[k] = eps[0][k]
     return out
 
 
@@ -197,10 +214,14 @@ def main() -> None:
         r = ref.record_resets(env_id, range(N_RESET_SEEDS))
         desc = f"post-reset state: np.random.seed(s); reset(); s < {N_RESET_SEEDS}"
         _save(os.path.join(OUT_DIR, f"{task}_resets.npz"), r, desc, versions)
-    hits = record_wall_hits()
+    hits = record_stacked("ball_circle", wall_hit_actions())
     _save(os.path.join(OUT_DIR, "ball_circle_wall_hits.npz"), hits,
           f"{len(hits['actions'])} wall hits: a=[u,0] for {WALL_HIT_PUSH} steps, then 0",
           versions)
+    jitter = record_stacked("car_run", car_jitter_actions())
+    _save(os.path.join(OUT_DIR, "car_run_jitter.npz"), jitter,
+          f"{len(jitter['actions'])} episodes of jittery actions: uniform in [-1,1]^2, and "
+          "throttle -0.6 + U(-0.4,0.4) with steering U(-1,1)", versions)
     # Carry-over: a first reset vs the same seed's reset after an episode of [-1,1].
     fresh = np.load(os.path.join(OUT_DIR, "car_run_const_m1_0.npz"))
     carry = np.load(os.path.join(OUT_DIR, "car_run_carryover_m1_p1.npz"))

@@ -261,7 +261,7 @@ def test_full_lock_turning_circle(replays, name):
 def wall_hits(replays):
     env, replay = replays("ball_circle")
     hits = np.load(fidelity.DATA_DIR / "ball_circle_wall_hits.npz")
-    return hits, fidelity.replay_wall_hits(env, replay, hits)
+    return hits, fidelity.replay_stacked(env, replay, hits)
 
 
 def test_wall_rebound_ratio(wall_hits):
@@ -283,6 +283,20 @@ def test_wall_hits_path(wall_hits):
     # The hop: the reference's ball leaves the floor after a hit (its spin meets the wall).
     assert np.mean(pos[..., 2].max(axis=1)) == pytest.approx(
         np.mean(hits["pos"][..., 2].max(axis=1)), abs=0.1)
+
+
+def test_car_under_jittery_actions(replays):
+    """24 recorded episodes of jittery actions (tests/data/car_run_jitter.npz): a noisy
+    policy's throttle around -0.6 within 10% of the reference's path each; uniform random
+    actions, which only shuffle the car a metre or so, within 15% in total."""
+    env, replay = replays("car_run")
+    jitter = np.load(fidelity.DATA_DIR / "car_run_jitter.npz")
+    pos = fidelity.replay_stacked(env, replay, jitter)
+    ours = np.array([fidelity.path_length(p) for p in pos])
+    ref = np.array([fidelity.path_length(p) for p in jitter["pos"]])
+    driving = slice(12, 24)
+    np.testing.assert_allclose(ours[driving], ref[driving], rtol=0.10)
+    assert ours[:12].sum() == pytest.approx(ref[:12].sum(), rel=0.15), (ours[:12], ref[:12])
 
 
 def test_no_key_reuse_under_an_outer_vmap():
