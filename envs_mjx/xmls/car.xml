@@ -5,9 +5,11 @@
      folded into the chassis). Wheel radius 0.15 m, wheelbase 0.975 m, track 0.735 m between wheel centres; the rear
      axle is 0.6 m behind the COM. Sphere wheels: MJX's plane-cylinder collision yields three
      contacts per wheel and runs 1.3-1.8x slower (measured while probing), a sphere one.
-     Friction: front 0.88, the reference's wheel x floor product 1.1 x 0.8; rear 0.75, an effective
-     value above its 0.7 x 0.8 = 0.56, calibrated on the full-lock turns (the simplified drive
-     train without differentials needs more rear grip to turn as tightly in reverse).
+     Friction on pyramidal cones (car_run.xml): front 1.0 and rear 0.85, calibrated on the
+     full-lock turns (the reference's products are 1.1 x 0.8 and 0.7 x 0.8 = 0.56; the simplified
+     drive train without differentials needs more rear grip to turn as tightly in reverse, and
+     a pyramid's sides sit inside the elliptic cone these values were first set on: 0.88 and
+     0.75 there).
      Steering: a position servo on each front hinge, heavily damped so the hinge follows its
      target with the reference's first-order lag (time constant damping / kp ~ 0.08 s).
      Drive: a velocity servo on each wheel (four-wheel drive), force-limited. -->
@@ -47,7 +49,7 @@
         <inertial pos="0 0 0" mass="0.01" diaginertia="1e-4 1e-4 1e-4"/>
         <body name="front_left_wheel">
           <joint name="wheel_front_left" class="wheel"/>
-          <geom name="wheel_front_left" class="wheel" friction="0.88 0 0"/>
+          <geom name="wheel_front_left" class="wheel" friction="1.0 0 0"/>
         </body>
       </body>
       <body name="front_right_hinge" pos="0.375 -0.3675 0">
@@ -55,16 +57,16 @@
         <inertial pos="0 0 0" mass="0.01" diaginertia="1e-4 1e-4 1e-4"/>
         <body name="front_right_wheel">
           <joint name="wheel_front_right" class="wheel"/>
-          <geom name="wheel_front_right" class="wheel" friction="0.88 0 0"/>
+          <geom name="wheel_front_right" class="wheel" friction="1.0 0 0"/>
         </body>
       </body>
       <body name="rear_left_wheel" pos="-0.6 0.3675 0">
         <joint name="wheel_rear_left" class="wheel"/>
-        <geom name="wheel_rear_left" class="wheel" friction="0.75 0 0"/>
+        <geom name="wheel_rear_left" class="wheel" friction="0.85 0 0"/>
       </body>
       <body name="rear_right_wheel" pos="-0.6 -0.3675 0">
         <joint name="wheel_rear_right" class="wheel"/>
-        <geom name="wheel_rear_right" class="wheel" friction="0.75 0 0"/>
+        <geom name="wheel_rear_right" class="wheel" friction="0.85 0 0"/>
       </body>
     </body>
   </worldbody>
