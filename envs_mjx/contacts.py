@@ -40,12 +40,6 @@ class PolygonWalls:
     #: Ball-wall friction coefficient (the reference multiplies the bodies' coefficients).
     friction: float = 0.55
 
-    def depths(self, pos, radius, xp=jnp):
-        """How far a sphere at pos [..., 3] reaches past each of the two nearest walls [..., 2]
-        (> 0: in contact)."""
-        normal = self.nearest_normals(pos[..., 0:2], xp)
-        return xp.sum(pos[..., None, :] * normal, axis=-1) + radius - self.apothem
-
     def nearest_normals(self, xy, xp=jnp):
         """The outward normals [..., 2, 3] of the two walls flanking the direction of xy:
         the only ones a body inside the polygon, smaller than a side, can touch at once."""
@@ -88,7 +82,8 @@ def sphere_impulse(pos, vel, omega, *, walls, floor_normal, floor_friction, radi
     horizontal = xp.concatenate([1.0 + zero, 1.0 + zero, zero], axis=-1)
     floor_j = xp.zeros_like(v)
     normal = walls.nearest_normals(pos[..., 0:2], xp).astype(pos.dtype)  # [..., 2, 3]
-    depth = walls.depths(pos, r, xp)  # [..., 2]
+    # [..., 2]: how far the sphere reaches past each of those walls (> 0: in contact).
+    depth = xp.sum(pos[..., None, :] * normal, axis=-1) + r - walls.apothem
     target = -walls.erp * xp.maximum(depth, 0.0) / h
     touching = depth > 0.0
     wall_n = [xp.zeros_like(depth[..., 0:1]) for _ in range(2)]

@@ -66,8 +66,9 @@ TASKS: dict[str, tuple[Any, Any]] = {
 
 @dataclasses.dataclass(frozen=True)
 class Drive:
-    """What the physics applies at every substep: the agent's controls and wrench, plus the
-    world's walls where it has analytic ones (`envs_mjx.contacts`). Written for jax.numpy and
+    """What the physics applies at every substep: the agent's controls and wrench, plus, for
+    an agent with `analytic_contacts` (the ball), its contacts of `envs_mjx.contacts`: the
+    floor's friction and the world's walls where it has them. Written for jax.numpy and
     numpy alike (`xp`), as the agents are."""
 
     agent: Any

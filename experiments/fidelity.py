@@ -67,8 +67,14 @@ def make_replay(env):
     return jax.jit(replay)
 
 
+def path_lengths(pos: np.ndarray) -> np.ndarray:
+    """Sum of per-step xy displacements of positions [..., T+1, 3], one per leading index
+    (stacked episodes)."""
+    return np.sum(np.linalg.norm(np.diff(pos[..., :2], axis=-2), axis=-1), axis=-1)
+
+
 def path_length(pos: np.ndarray) -> float:
-    return float(np.sum(np.linalg.norm(np.diff(pos[:, :2], axis=0), axis=1)))
+    return float(path_lengths(pos))
 
 
 def turning_radius(pos: np.ndarray, skip: int = 40) -> float:
@@ -141,8 +147,7 @@ def main(argv: list[str]) -> int:
             hits = np.load(DATA_DIR / "ball_circle_wall_hits.npz")
             pos = replay_stacked(env, replay, hits)
             ref, ours = rebound_ratios(hits["pos"]), rebound_ratios(pos)
-            ref_len = sum(path_length(p) for p in hits["pos"])
-            ours_len = sum(path_length(p) for p in pos)
+            ref_len, ours_len = path_lengths(hits["pos"]).sum(), path_lengths(pos).sum()
             print(f"wall rebound ratio over {len(ref)} hits: reference mean {ref.mean():.3f} "
                   f"(min {ref.min():.2f}, max {ref.max():.2f}), ours mean {ours.mean():.3f} "
                   f"(min {ours.min():.2f}, max {ours.max():.2f}); their path in total: "
@@ -152,8 +157,8 @@ def main(argv: list[str]) -> int:
             jitter = np.load(DATA_DIR / "car_run_jitter.npz")
             pos = replay_stacked(env, replay, jitter)
             for label, rows in (("uniform", slice(0, 12)), ("throttle -0.6 + noise", slice(12, 24))):
-                ref_len = sum(path_length(p) for p in jitter["pos"][rows])
-                ours_len = sum(path_length(p) for p in pos[rows])
+                ref_len = path_lengths(jitter["pos"][rows]).sum()
+                ours_len = path_lengths(pos[rows]).sum()
                 print(f"jittery actions, {label} (12 episodes): path in total reference "
                       f"{ref_len:.1f} m, ours {ours_len:.1f} m ({100 * (ours_len / ref_len - 1):+.1f}%)")
             for f in sequence_files(task):

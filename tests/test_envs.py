@@ -277,8 +277,8 @@ def test_wall_rebound_ratio(wall_hits):
 def test_wall_hits_path(wall_hits):
     """The path over the 48 hits (run-up, rebound, hop and roll back) within 5% in total."""
     hits, pos = wall_hits
-    ref_len = sum(fidelity.path_length(p) for p in hits["pos"])
-    ours_len = sum(fidelity.path_length(p) for p in pos)
+    ref_len = fidelity.path_lengths(hits["pos"]).sum()
+    ours_len = fidelity.path_lengths(pos).sum()
     assert ours_len == pytest.approx(ref_len, rel=0.05), (ref_len, ours_len)
     # The hop: the reference's ball leaves the floor after a hit (its spin meets the wall).
     assert np.mean(pos[..., 2].max(axis=1)) == pytest.approx(
@@ -292,8 +292,7 @@ def test_car_under_jittery_actions(replays):
     env, replay = replays("car_run")
     jitter = np.load(fidelity.DATA_DIR / "car_run_jitter.npz")
     pos = fidelity.replay_stacked(env, replay, jitter)
-    ours = np.array([fidelity.path_length(p) for p in pos])
-    ref = np.array([fidelity.path_length(p) for p in jitter["pos"]])
+    ours, ref = fidelity.path_lengths(pos), fidelity.path_lengths(jitter["pos"])
     driving = slice(12, 24)
     np.testing.assert_allclose(ours[driving], ref[driving], rtol=0.10)
     assert ours[:12].sum() == pytest.approx(ref[:12].sum(), rel=0.15), (ours[:12], ref[:12])
