@@ -38,6 +38,7 @@ from experiments.sweep import (
     label_column,
     load_cell,
 )
+from shrl_jax.registry import RUN_CONTROL_FIELDS
 
 DEFAULTS = {"variants": "", "out": "", "envs": ",".join(PAPER_ENVS), "algos": "",
             "title": ""}
@@ -68,8 +69,7 @@ def parse_variants(text: str) -> list[tuple[str, Path]]:
     return out
 
 
-IGNORED = {"out", "resume", "overwrite", "wandb", "wandb_project", "keep_checkpoints",
-           "seeds"}
+IGNORED = {*RUN_CONTROL_FIELDS, "seeds"}
 """Run options that say where and how a run was kept, not what it trained (and the
 number of seeds, which the per-seed returns show)."""
 

@@ -93,6 +93,9 @@ class RunSettings(LoopConfig):
     """Number of seeds trained together (vmapped, sharded over devices)."""
     keep_checkpoints: int = 3
     """How many of the latest checkpoints to keep."""
+    checkpoint_s: float = 300.0
+    """Least seconds between checkpoints (0: after every chunk); the last chunk is always
+    saved. A full replay buffer takes seconds to save, as long as a third of a chunk."""
     out: str = ""
     """Run directory (default: runs/<env>__<algo>__<seed>__<time>)."""
     resume: bool = False
@@ -125,8 +128,8 @@ RunConfig.__doc__ = (
 
 
 # Fields that say where and how a run is stored, not what is trained.
-RUN_CONTROL_FIELDS = ("out", "resume", "overwrite", "keep_checkpoints", "wandb",
-                      "wandb_project")
+RUN_CONTROL_FIELDS = ("out", "resume", "overwrite", "keep_checkpoints", "checkpoint_s",
+                      "wandb", "wandb_project")
 
 
 def validate(cfg: RunConfig) -> None:
@@ -134,6 +137,8 @@ def validate(cfg: RunConfig) -> None:
     for name in ("seeds", "steps", "num_envs", "chunk_steps", "keep_checkpoints"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name} must be at least 1, got {getattr(cfg, name)}")
+    if not cfg.checkpoint_s >= 0:
+        raise ValueError(f"checkpoint_s must be at least 0, got {cfg.checkpoint_s}")
     if cfg.steps % cfg.num_envs:
         raise ValueError(
             f"steps ({cfg.steps}) must be a multiple of num_envs ({cfg.num_envs})"

@@ -225,6 +225,7 @@ class Run:
         )
 
         recent: list[list] = []
+        last_save = time.monotonic()
         while t < cfg.iterations:
             index = t // n_chunk
             start = time.perf_counter()
@@ -253,7 +254,9 @@ class Run:
             train_s += chunk_s
             if logs is not None:
                 logs.chunk(t * cfg.num_envs, rows, CSV_COLUMNS, diag, keys)
-            self._save(index + 1, state, t, train_s)
+            if self._save_due(last_save, t >= cfg.iterations):
+                self._save(index + 1, state, t, train_s)
+                last_save = time.monotonic()
             recent = (recent + rows)[-max(1, cfg.seeds * cfg.num_envs * 2) :]
             self._progress(metrics, t, chunk_s, done_steps, recent)
 
@@ -262,6 +265,12 @@ class Run:
         if logs is not None:
             logs.close()
         return self._finish(compile_s, train_s)
+
+    def _save_due(self, last_save: float, final: bool) -> bool:
+        """Whether this chunk is checkpointed: the last one, or `checkpoint_s` after the
+        previous save, decided by process 0 (saving is collective)."""
+        due = final or time.monotonic() - last_save >= self.cfg.checkpoint_s
+        return bool(broadcast(np.int32(due)))
 
     def _replicated(self, tree):
         """`tree` (the same on every process) as arrays that every device holds: a jit

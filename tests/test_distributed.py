@@ -24,6 +24,7 @@ ARGS = [
     "steps=2400",
     "num_envs=2",
     "chunk_steps=200",
+    "checkpoint_s=0",  # every chunk: the kill tests count checkpointed chunks
     "td3.hidden=16,16",
     "td3.batch_size=32",
     "td3.warmup_steps=100",

@@ -26,6 +26,7 @@ ARGS = [
     "steps=2400",
     "num_envs=2",
     "chunk_steps=200",
+    "checkpoint_s=0",  # every chunk: the kill tests count checkpointed chunks
     "keep_checkpoints=2",
     "td3.hidden=16,16",
     "td3.batch_size=32",
@@ -263,6 +264,7 @@ def test_kill_and_resume_on_a_real_task(tmp_path):
         "seeds=2",
         "steps=900",
         "chunk_steps=300",
+        "checkpoint_s=0",
         "td3.hidden=16,16",
         "td3.batch_size=32",
         "td3.warmup_steps=200",
@@ -295,6 +297,18 @@ def test_seeds_sharded_over_two_devices(reference, tmp_path):
         )
 
 
+def test_checkpoints_are_spaced_by_checkpoint_s(reference, tmp_path):
+    """A run whose checkpoint_s outlasts it saves its last chunk only (a full replay buffer
+    takes seconds to save) and trains exactly what the every-chunk reference trained."""
+    ref_out, _ = reference
+    out = tmp_path / "sparse"
+    args = [a for a in ARGS if not a.startswith("checkpoint_s=")]
+    assert run_cli.main([*args, "checkpoint_s=1e9", f"out={out}"]) == 0
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["12"]  # 2400 / 200
+    assert sorted(p.name for p in (ref_out / "checkpoints").iterdir()) == ["11", "12"]
+    assert _without_wall_time(_rows(out)) == _without_wall_time(_rows(ref_out))
+
+
 def test_resume_must_not_change_the_config(reference, capsys):
     out, _ = reference
     with pytest.raises(SystemExit, match="seeds=3 differs from the run being resumed"):
@@ -314,6 +328,7 @@ def test_resume_must_not_change_the_config(reference, capsys):
         (["td3.hidden=64,x"], "td3.hidden must be comma-separated integers"),
         (["steps=-5"], "steps must not be negative"),
         (["seeds=0"], "seeds must be at least 1"),
+        (["checkpoint_s=-1"], "checkpoint_s must not be negative"),
         (["resume=maybe"], "resume must be true or false"),
         (["env=probe_bandit", "seed=12345", "resume=true"], "no unfinished run"),
         (["out=/nonexistent/run", "resume=true"], "nothing to resume"),

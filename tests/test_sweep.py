@@ -246,6 +246,7 @@ KILLED = [
     "steps=24000",
     "num_envs=2",
     "chunk_steps=400",
+    "checkpoint_s=0",  # every chunk: the test kills the cell after two checkpoints
     "td3.hidden=8",
     "td3.batch_size=8",
     "td3.warmup_steps=40",
