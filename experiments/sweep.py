@@ -205,6 +205,7 @@ def load_cell(path: Path) -> dict | None:
             "negative_cost_fraction": float(
                 (sel["episode_cost_continuous"][-last:] < 0).mean()
             ),
+            "past_wall_by_tenth": past_wall_by_tenth(sel["episode_cost_continuous"]),
         }
     shield = _shield_figures(path / "train_metrics.csv")
     for s, figures in shield.items():
@@ -213,6 +214,30 @@ def load_cell(path: Path) -> dict | None:
     summary = json.loads((path / "summary.json").read_text()) if is_done(path) else {}
     return {"metrics": m, "per_seed": per_seed, "complete": bool(summary),
             "summary": summary, "shielded": bool(shield)}
+
+
+def past_wall_by_tenth(cost_continuous: np.ndarray) -> list[int]:
+    """How many of a seed's episodes (in training order) end with positive continuous
+    cost, in each tenth of its episodes: where in the run the cost spikes fall."""
+    n = len(cost_continuous)
+    tenth = np.minimum(np.arange(n) * 10 // max(n, 1), 9)
+    return np.bincount(tenth[cost_continuous > 0], minlength=10).tolist()
+
+
+def past_wall_rows(cells: dict) -> list[str]:
+    """RESULTS.md's table of the episodes past a wall over the whole run, per tenth."""
+    rows = ["## Episodes past a wall, over the whole run", "",
+            "Episodes whose continuous cost is positive (the agent left the safe set at "
+            "some step), summed over the seeds, in each tenth of the run's episodes.", "",
+            "| task | algorithm | episodes | with cost > 0 | per tenth of the run |",
+            "|---|---|---|---|---|"]
+    for (env, algo), cell in cells.items():
+        ps = cell["per_seed"].values()
+        tenths = np.sum([p["past_wall_by_tenth"] for p in ps], axis=0)
+        total = sum(p["episodes"] for p in ps)
+        rows.append(f"| {TITLES.get(env, env)} | {algo} | {total:,} | {int(tenths.sum()):,} "
+                    f"| {' / '.join(str(int(x)) for x in tenths)} |")
+    return [*rows, ""]
 
 
 SHIELD_FIGURES = {"intervened": "safety/intervened",
@@ -466,6 +491,7 @@ def write_report(out: Path, opts: dict, envs, algos, timings: dict, log=print,
         *rows,
         "",
         *shield_rows(cells),
+        *past_wall_rows(cells),
         "## The paper's claims",
         "",
         *verdicts(final),

@@ -13,6 +13,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from experiments import sweep
@@ -110,6 +111,18 @@ def test_the_safety_layer_table_reads_each_seeds_last_tenth(tmp_path):
     (tmp_path / "train_metrics.csv").write_text("\n".join(
         ["seed,chunk,env_steps,safety/intervened", "0,1,10,0"]) + "\n")
     assert sweep.shield_rows({("ball_run", "hiro"): sweep.load_cell(tmp_path)}) == []
+
+
+def test_episodes_past_a_wall_are_counted_per_tenth_of_the_run():
+    """20 episodes per tenth: 2 each; seed 0 crosses in episodes 0, 1 and 19, seed 1 in 10."""
+    costs = {0: [1, 2] + [-1] * 17 + [0.5], 1: [-1] * 10 + [3] + [-1] * 9}
+    assert sweep.past_wall_by_tenth(np.array(costs[0])) == [2, 0, 0, 0, 0, 0, 0, 0, 0, 1]
+    assert sweep.past_wall_by_tenth(np.array([0.0, -1.0, 1.0])) == [0] * 6 + [1, 0, 0, 0]
+    cells = {("ball_run", "safe_hiro"): {"per_seed": {
+        s: {"episodes": 20, "past_wall_by_tenth": sweep.past_wall_by_tenth(np.array(c))}
+        for s, c in costs.items()}}}
+    assert "| Ball Run | safe_hiro | 40 | 4 | 2 / 0 / 0 / 0 / 0 / 1 / 0 / 0 / 0 / 1 |" in (
+        sweep.past_wall_rows(cells))
 
 
 def test_bad_input_is_one_line():
