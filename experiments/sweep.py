@@ -279,8 +279,10 @@ def shield_rows(cells: dict) -> list[str]:
     for (env, algo), cell in shielded.items():
         mean = {k: float(np.mean([p.get(k, np.nan) for p in cell["per_seed"].values()]))
                 for k in SHIELD_FIGURES}
-        # a cell logged before the margin metric existed has no such column
-        margin = "-" if np.isnan(mean["margin"]) else f"{mean['margin']:.2e}"
+        # no margin: a cell without the ensemble margin (zeros), or logged before the
+        # margin metric existed (no such column)
+        no_margin = np.isnan(mean["margin"]) or mean["margin"] == 0
+        margin = "-" if no_margin else f"{mean['margin']:.2e}"
         rows.append(f"| {TITLES.get(env, env)} | {algo} | {mean['intervened']:.1%} | "
                     f"{mean['box_infeasible']:.1%} | {margin} |")
     return [*rows, ""]

@@ -107,6 +107,12 @@ def test_the_safety_layer_table_reads_each_seeds_last_tenth(tmp_path):
     table = "\n".join(sweep.shield_rows({("ball_run", "safe_hiro"):
                                          sweep.load_cell(tmp_path)}))
     assert "| Ball Run | safe_hiro | 100.0% | 30.0% | - |" in table
+    # A shield without the ensemble margin logs zeros: none shown either.
+    zeros = [r.rpartition(",")[0] + ",0" if i else r for i, r in enumerate(rows)]
+    (tmp_path / "train_metrics.csv").write_text("\n".join(zeros) + "\n")
+    table = "\n".join(sweep.shield_rows({("ball_run", "safe_hiro"):
+                                         sweep.load_cell(tmp_path)}))
+    assert "| Ball Run | safe_hiro | 100.0% | 30.0% | - |" in table
     # A cell whose shield never acted (a non-safe algorithm) gets no row.
     (tmp_path / "train_metrics.csv").write_text("\n".join(
         ["seed,chunk,env_steps,safety/intervened", "0,1,10,0"]) + "\n")
