@@ -217,18 +217,21 @@ def load_cell(path: Path) -> dict | None:
 
 
 def past_wall_by_tenth(cost_continuous: np.ndarray) -> list[int]:
-    """How many of a seed's episodes (in training order) end with positive continuous
-    cost, in each tenth of its episodes: where in the run the cost spikes fall."""
+    """How many of a seed's episodes (in training order) have positive continuous cost
+    (the last-tenth column's test, cost < 0, failed), in each tenth of its episodes:
+    where in the run the cost spikes fall."""
     n = len(cost_continuous)
     tenth = np.minimum(np.arange(n) * 10 // max(n, 1), 9)
     return np.bincount(tenth[cost_continuous > 0], minlength=10).tolist()
 
 
 def past_wall_rows(cells: dict) -> list[str]:
-    """RESULTS.md's table of the episodes past a wall over the whole run, per tenth."""
-    rows = ["## Episodes past a wall, over the whole run", "",
-            "Episodes whose continuous cost is positive (the agent left the safe set at "
-            "some step), summed over the seeds, in each tenth of the run's episodes.", "",
+    """RESULTS.md's table of the episodes with positive continuous cost over the whole
+    run, per tenth."""
+    rows = ["## Episodes with continuous cost > 0, over the whole run", "",
+            "Episodes whose continuous cost is positive (on balance outside the walls: the "
+            "sum of arctan(signed distance past each wall) over the episode's steps), "
+            "summed over the seeds, in each tenth of the run's episodes.", "",
             "| task | algorithm | episodes | with cost > 0 | per tenth of the run |",
             "|---|---|---|---|---|"]
     for (env, algo), cell in cells.items():

@@ -95,7 +95,7 @@ class RunSettings(LoopConfig):
     """How many of the latest checkpoints to keep."""
     checkpoint_s: float = 300.0
     """Least seconds between checkpoints (0: after every chunk); the last chunk is always
-    saved. A full replay buffer takes seconds to save, as long as a third of a chunk."""
+    saved (saving a full replay buffer is slow beside a chunk)."""
     out: str = ""
     """Run directory (default: runs/<env>__<algo>__<seed>__<time>)."""
     resume: bool = False

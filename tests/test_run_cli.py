@@ -298,8 +298,8 @@ def test_seeds_sharded_over_two_devices(reference, tmp_path):
 
 
 def test_checkpoints_are_spaced_by_checkpoint_s(reference, tmp_path):
-    """A run whose checkpoint_s outlasts it saves its last chunk only (a full replay buffer
-    takes seconds to save) and trains exactly what the every-chunk reference trained."""
+    """A run whose checkpoint_s outlasts it saves its last chunk only (saving a full replay
+    buffer is slow) and trains exactly what the every-chunk reference trained."""
     ref_out, _ = reference
     out = tmp_path / "sparse"
     args = [a for a in ARGS if not a.startswith("checkpoint_s=")]

@@ -120,7 +120,8 @@ def test_the_safety_layer_table_reads_each_seeds_last_tenth(tmp_path):
 
 
 def test_episodes_past_a_wall_are_counted_per_tenth_of_the_run():
-    """20 episodes per tenth: 2 each; seed 0 crosses in episodes 0, 1 and 19, seed 1 in 10."""
+    """20 episodes per seed, 2 per tenth; seed 0's cost is positive in episodes 0, 1 and 19,
+    seed 1's in episode 10."""
     costs = {0: [1, 2] + [-1] * 17 + [0.5], 1: [-1] * 10 + [3] + [-1] * 9}
     assert sweep.past_wall_by_tenth(np.array(costs[0])) == [2, 0, 0, 0, 0, 0, 0, 0, 0, 1]
     assert sweep.past_wall_by_tenth(np.array([0.0, -1.0, 1.0])) == [0] * 6 + [1, 0, 0, 0]
