@@ -23,7 +23,7 @@ from brax.envs.base import Env, State
 from envs_mjx import contacts
 from envs_mjx.agents import BallAgent, CarAgent
 from envs_mjx.physics import make_physics
-from envs_mjx.tasks import CircleTask, RunTask
+from envs_mjx.tasks import INVARIANT_OBS, CircleTask, RunTask
 
 XML_DIR = Path(__file__).parent / "xmls"
 ACTION_BOUND = 1.0
@@ -121,6 +121,11 @@ class SafetyEnv(Env):
     @property
     def action_size(self) -> int:
         return 2
+
+    @property
+    def invariant_obs(self) -> tuple[int, ...]:
+        """The observation dims the task's reward and constraints do not depend on."""
+        return INVARIANT_OBS[self.task.name]
 
     @property
     def backend(self) -> str:

@@ -130,3 +130,10 @@ class RunTask:
 
     def extra_obs(self, pos):
         return jnp.zeros(pos.shape[:-1] + (0,))
+
+
+INVARIANT_OBS = {RunTask.name: (0,), CircleTask.name: ()}
+"""Per task: the observation dims that neither its reward nor its constraints depend on.
+Run: obs[0] = 0.1 x along the corridor (every agent's first dim); the walls are y = +-2 at
+every x, and the potential toward x = 1000 pays the progress whatever x it starts from.
+Circle: none (the circle and the lines x = +-6 fix both axes)."""

@@ -258,6 +258,42 @@ def test_disc_high_level_acts_in_the_unit_box_and_its_goals_stay_in_the_disc(sha
         assert np.all(np.isclose(radius, 0.4, rtol=1e-5) | (radius < 1e-6))
 
 
+@pytest.mark.parametrize("sees", [True, False])
+def test_high_level_ignores_the_tasks_invariant_x_unless_it_sees_it(sees):
+    """hiro.high_sees_invariant=false: the high actor and critic are the same at every
+    x along Run's corridor (obs[0]); the low level still sees x. With the default they
+    depend on it (random weights)."""
+    import envs_mjx
+
+    env = envs_mjx.make("ball_run")
+    cfg = dataclasses.replace(
+        CFG, env="ball_run", hiro=dataclasses.replace(CFG.hiro, high_sees_invariant=sees)
+    )
+    algo = make_train(cfg, env, shield=Shield.disabled(2)).algo
+    low, high = algo.low.init(jax.random.key(0)), algo.high.init(jax.random.key(1))
+    obs = jax.random.normal(jax.random.key(2), (64, env.observation_size))
+    moved = obs.at[:, 0].add(3.0)  # 30 m further along the corridor
+    goal = algo.high_goal(high.actor, obs)
+    q = algo.high.q_values(high.critic, obs, goal)[0]
+    goal_moved = algo.high_goal(high.actor, moved)
+    q_moved = algo.high.q_values(high.critic, moved, goal)[0]
+    low_gap = jnp.abs(algo.low_action(low.actor, obs, goal)
+                      - algo.low_action(low.actor, moved, goal)).max()
+    assert float(low_gap) > 1e-3
+    if sees:
+        assert float(jnp.abs(goal - goal_moved).max()) > 1e-3
+        assert float(jnp.abs(q - q_moved).max()) > 1e-3
+    else:
+        np.testing.assert_array_equal(goal, goal_moved)
+        np.testing.assert_array_equal(q, q_moved)
+        # Every other dim still matters.
+        other = obs.at[:, 1].add(3.0)
+        assert float(jnp.abs(goal - algo.high_goal(high.actor, other)).max()) > 1e-3
+    circle = envs_mjx.make("ball_circle")
+    circle_cfg = dataclasses.replace(cfg, env="ball_circle")
+    assert make_train(circle_cfg, circle, shield=Shield.disabled(2)).algo.high.ignored_inputs == ()
+
+
 def test_add_masked_writes_only_the_masked_rows_in_order():
     state = replay.init(jnp.zeros(()), 5)
     state = replay.add_masked(

@@ -119,6 +119,12 @@ class HIROConfig:
     """Std of the Gaussian candidates, in units of goal_range."""
     low_sees_xy: bool = True
     """Whether the low level observes the absolute xy (obs[0:2]); see the module doc."""
+    high_sees_invariant: bool = True
+    """Whether the high level's actor and critic see the task's invariant observation
+    dims (`envs_mjx.tasks.INVARIANT_OBS`: Run's 0.1 x along the corridor, none on
+    Circle). False zeroes them there: its critic then cannot grow a slope in a
+    coordinate the return does not depend on, which bootstrapping at the truncation of
+    the farthest episodes would extrapolate (README, "HIRO's defaults")."""
     low: TD3Config = dataclasses.field(default_factory=lambda: _level_defaults(128))
     """Low-level TD3 (acts in the env; random actions for its warmup_steps)."""
     high: TD3Config = dataclasses.field(default_factory=lambda: _level_defaults(100))
@@ -254,7 +260,13 @@ def make_train(loop: LoopConfig, h: HIROConfig, env, shield: Shield) -> Trainer:
     # Box goals: the high level acts within +-goal_range. Disc and polar goals: within
     # the unit box, which `algo.goal` maps onto the disc (its critic sees that action).
     bound = h.goal_range if h.goal_shape == "box" else 1.0
-    high = TD3(h.high, obs_size, k, low=-bound, high=bound)
+    ignored = ()
+    if not h.high_sees_invariant:
+        if not hasattr(env, "invariant_obs"):
+            raise ValueError("hiro.high_sees_invariant=false needs a task that names its "
+                             "invariant observation dims (envs_mjx tasks)")
+        ignored = tuple(env.invariant_obs)
+    high = TD3(h.high, obs_size, k, low=-bound, high=bound, ignored_inputs=ignored)
     algo = HIRO(low=low, high=high, cfg=h)
     n_envs = loop.num_envs
     total = loop.iterations

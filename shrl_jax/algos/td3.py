@@ -142,6 +142,7 @@ class TD3:
         action_size: int,
         low: float | jax.Array = -1.0,
         high: float | jax.Array = 1.0,
+        ignored_inputs: tuple[int, ...] = (),
     ):
         if cfg.critic_loss not in CRITIC_LOSSES:
             raise ValueError(
@@ -150,6 +151,9 @@ class TD3:
             )
         self.cfg = cfg
         self.obs_size = obs_size
+        # Obs dims set to 0 before the actor and the critic see them: a coordinate the
+        # task does not depend on, which the networks would extrapolate in otherwise.
+        self.ignored_inputs = tuple(ignored_inputs)
         self.action_size = action_size
         self.low = jnp.broadcast_to(jnp.asarray(low, jnp.float32), (action_size,))
         self.high = jnp.broadcast_to(jnp.asarray(high, jnp.float32), (action_size,))
@@ -180,9 +184,14 @@ class TD3:
             critic_opt=self.critic_tx.init(critic),
         )
 
+    def _visible(self, obs: jax.Array) -> jax.Array:
+        if not self.ignored_inputs:
+            return obs
+        return obs.at[..., list(self.ignored_inputs)].set(0.0)
+
     def policy(self, params: dict, obs: jax.Array) -> jax.Array:
         """The deterministic policy pi(s), in env units."""
-        return self._scale(self.actor_net.apply(params, obs))
+        return self._scale(self.actor_net.apply(params, self._visible(obs)))
 
     def explore(self, state: TD3State, obs: jax.Array, key: jax.Array) -> jax.Array:
         """pi(s) plus Gaussian exploration noise, clipped to the bounds."""
@@ -200,7 +209,7 @@ class TD3:
         )
 
     def q_values(self, params: dict, obs: jax.Array, action: jax.Array):
-        return self.critic_net.apply(params, obs, action)
+        return self.critic_net.apply(params, self._visible(obs), action)
 
     def update(
         self,

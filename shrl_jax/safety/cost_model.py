@@ -63,6 +63,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from envs_mjx.tasks import INVARIANT_OBS
 from shrl_jax.safety import projection as safety_layer
 
 FORMAT_VERSION = 1
@@ -81,10 +82,10 @@ are arctan of a distance (slope 1 at the wall)."""
 SPAWNS = ("env", "wide")
 """Start distributions of the data episodes (CostModelConfig.spawn)."""
 
-INVARIANT_INPUTS = {"run": (0,), "circle": ()}
-"""Per task (`envs_mjx` task name): the observation dims that neither its constraints
-nor their one-step change depend on, which `drop_invariant` leaves out of the model's
-input. Run: obs[0] = 0.1 x, along the corridor (the walls are y = +-2); the data start
+INVARIANT_INPUTS = INVARIANT_OBS
+"""Per task (`envs_mjx` task name): the observation dims that neither its reward nor
+its constraints depend on (`envs_mjx.tasks.INVARIANT_OBS`), so neither does the
+constraints' one-step change; `drop_invariant` leaves them out of the model's input. Run: obs[0] = 0.1 x; the data start
 within metres of the origin, trained policies run tens of metres, so g(s) would be
 extrapolated in x. Circle: none; its free axis y is covered by the wide-spawn data
 (|y| <= 6 against the circle's 7) and also enters its extra obs (the distance to the
