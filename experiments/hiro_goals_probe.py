@@ -1,11 +1,16 @@
 """Probes a HIRO run's latest checkpoint: where its high level puts the goals, what its
 critic says about them, and what the low level makes of fixed goals.
 
-    python -m experiments.hiro_goals_probe out=<run dir> episodes=4
+    python -m experiments.hiro_goals_probe out=<run dir> episodes=4 [evaluate=false]
 
 Per trained seed, on the last 3,000 windows of the seed's high-level buffer: the
 deterministic goal mu_hi(s) (norm, |angle| from +x, share at the bound per dim), the
-critic's Q1 at the policy's goal norm by angle (-60..60 degrees), and the evaluated
+critic's Q1 at the policy's goal norm by angle (-60..60 degrees); the critic against
+what any policy can earn: min(Q1, Q2)(s, mu_hi(s)) beside r_max / (1 - gamma), r_max
+the largest window reward in the whole buffer (a value above it is overestimation,
+since truncated episodes bootstrap), and how that value moves when the task's invariant
+observation dims (Run: 0.1 x) are shifted by 1.0 (10 m), which the return does not
+depend on; and (unless evaluate=false) the evaluated
 return and continuous cost of the deterministic policy, of the policy with its goal
 turned straight ahead (same norm, y = 0) and of constant goals (the same goal at every
 decision). Prints; writes nothing. README, "HIRO's defaults", quotes its figures.
@@ -20,9 +25,12 @@ from pathlib import Path
 
 from experiments.cli import parse_overrides
 
-DEFAULTS = {"out": "", "episodes": 4, "eval_seed": 7}
+DEFAULTS = {"out": "", "episodes": 4, "eval_seed": 7, "evaluate": True}
 DOCS = {"out": "the HIRO run directory", "episodes": "episodes per evaluated policy",
-        "eval_seed": "seed of the evaluation's starts"}
+        "eval_seed": "seed of the evaluation's starts",
+        "evaluate": "also evaluate the policy, turned straight and constant goals"}
+SHIFT = 1.0
+"""Shift of the invariant obs dims at which the critic is read again (Run: 10 m)."""
 ANGLES = (-60, -40, -20, 0, 20, 40, 60)
 """Degrees from +x at which the critic is read."""
 
@@ -77,6 +85,19 @@ def _probe(opts: dict, tmp: Path) -> int:
             for a in np.radians(ANGLES)
         ]
 
+        bound = float(jnp.max(s.high_buffer.data.reward[:n])) / (1.0 - h.high.gamma)
+        value = lambda o, s=s: jnp.minimum(
+            *algo.high.q_values(s.high.critic, o, algo.high.policy(s.high.actor, o)))
+        v = value(obs)
+        dims = list(run.env.invariant_obs)
+        moves = [float(jnp.median(value(obs.at[:, dims].add(d)) - v)) if dims else 0.0
+                 for d in (-SHIFT, SHIFT)]
+        print(f"seed {cfg.seed + i}: high critic min(Q1, Q2)(s, mu_hi) median "
+              f"{float(jnp.median(v)):.0f} (p5 {float(jnp.percentile(v, 5)):.0f}, p95 "
+              f"{float(jnp.percentile(v, 95)):.0f}) against r_max / (1 - gamma) = "
+              f"{bound:.0f}; with invariant obs dims {dims} shifted by -+{SHIFT}: "
+              f"{moves[0]:+.0f} / {moves[1]:+.0f}")
+
         def policy(const=None, straight=False, s=s):
             def decide(o):
                 new = algo.high_goal(s.high.actor, o) if const is None else jnp.array(const)
@@ -84,6 +105,11 @@ def _probe(opts: dict, tmp: Path) -> int:
 
             return evaluation_policy(algo, s, decide)
 
+        print(f"  mu_hi norm {float(jnp.mean(norm)):.3f}, |angle| "
+              f"{float(jnp.mean(jnp.abs(angle))):.0f} deg, at the bound x {at[0]:.2f} "
+              f"y {at[1]:.2f}; Q1 by angle {ANGLES}: {np.round(q_by_angle, 2).tolist()}")
+        if not opts["evaluate"]:
+            continue
         rows = [("policy", policy()), ("policy turned straight", policy(straight=True))]
         rows += [(f"constant ({x:.2f}, {y:.2f})", policy(const=(x, y))) for x, y in consts]
         evals = []
@@ -91,9 +117,6 @@ def _probe(opts: dict, tmp: Path) -> int:
             e = jax.jit(lambda k, p=p: evaluate(run.env, p, run.shield, k))(keys)
             evals.append(f"{name} {float(jnp.mean(e['return'])):.0f} / "
                          f"{float(jnp.mean(e['cost_continuous'])):+.0f}")
-        print(f"seed {cfg.seed + i}: mu_hi norm {float(jnp.mean(norm)):.3f}, |angle| "
-              f"{float(jnp.mean(jnp.abs(angle))):.0f} deg, at the bound x {at[0]:.2f} "
-              f"y {at[1]:.2f}; Q1 by angle {ANGLES}: {np.round(q_by_angle, 2).tolist()}")
         print("  return / continuous cost: " + "; ".join(evals))
     return 0
 
