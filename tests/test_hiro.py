@@ -289,9 +289,10 @@ def test_high_level_ignores_the_tasks_invariant_x_unless_it_sees_it(sees):
         # Every other dim still matters.
         other = obs.at[:, 1].add(3.0)
         assert float(jnp.abs(goal - algo.high_goal(high.actor, other)).max()) > 1e-3
-    circle = envs_mjx.make("ball_circle")
-    circle_cfg = dataclasses.replace(cfg, env="ball_circle")
-    assert make_train(circle_cfg, circle, shield=Shield.disabled(2)).algo.high.ignored_inputs == ()
+        # Circle has no invariant dims: the option hides nothing there.
+        circle = dataclasses.replace(cfg, env="ball_circle")
+        circle_algo = make_train(circle, envs_mjx.make("ball_circle"), Shield.disabled(2)).algo
+        assert circle_algo.high.ignored_inputs == ()
 
 
 def test_add_masked_writes_only_the_masked_rows_in_order():

@@ -43,7 +43,7 @@ wall (the car never does); ``spawn="wide"`` starts the data episodes across the
 walls instead (:class:`WideSpawn`). ``spawn="env"`` is the default. Input domain
 (``drop_invariant``, off by default): the Run data stay within metres of the origin
 along the corridor while policies run far along it; leaving x out of the input makes
-the model the same at every x, as the constraint is (:data:`INVARIANT_INPUTS`).
+the model the same at every x, as the constraint is (:func:`invariant_inputs`).
 
 Beyond the paper's one-step model, two options (off by default): ``ensemble=N`` fits N
 members, each on a bootstrap resample of the data, whose mean is the model and whose
@@ -82,24 +82,20 @@ are arctan of a distance (slope 1 at the wall)."""
 SPAWNS = ("env", "wide")
 """Start distributions of the data episodes (CostModelConfig.spawn)."""
 
-INVARIANT_INPUTS = INVARIANT_OBS
-"""Per task (`envs_mjx` task name): the observation dims that neither its reward nor
-its constraints depend on (`envs_mjx.tasks.INVARIANT_OBS`), so neither does the
-constraints' one-step change; `drop_invariant` leaves them out of the model's input. Run: obs[0] = 0.1 x; the data start
-within metres of the origin, trained policies run tens of metres, so g(s) would be
-extrapolated in x. Circle: none; its free axis y is covered by the wide-spawn data
-(|y| <= 6 against the circle's 7) and also enters its extra obs (the distance to the
-circle)."""
-
-
 def invariant_inputs(task_name: str) -> tuple[int, ...]:
-    """`INVARIANT_INPUTS` of a task; ValueError (one line) for an unknown one."""
-    if task_name not in INVARIANT_INPUTS:
+    """The dims `drop_invariant` leaves out of a task's model input: the task's
+    `envs_mjx.tasks.INVARIANT_OBS` (neither its reward nor its constraints depend on
+    them, so neither does the constraints' one-step change); ValueError (one line) for
+    an unknown task. Run: obs[0] = 0.1 x; the data start within metres of the origin,
+    trained policies run tens of metres, so g(s) would be extrapolated in x. Circle:
+    none; its free axis y is covered by the wide-spawn data (|y| <= 6 against the
+    circle's 7) and also enters its extra obs (the distance to the circle)."""
+    if task_name not in INVARIANT_OBS:
         raise ValueError(
             f"no invariant inputs known for task {task_name!r}; "
-            f"valid: {', '.join(INVARIANT_INPUTS)}"
+            f"valid: {', '.join(INVARIANT_OBS)}"
         )
-    return INVARIANT_INPUTS[task_name]
+    return INVARIANT_OBS[task_name]
 
 
 # --------------------------------------------------------------------------- config
@@ -135,7 +131,7 @@ class CostModelConfig:
     """Data episode starts: "env" (the task's) or "wide" (across walls: WideSpawn)."""
     drop_invariant: bool = False
     """Extension: leave out of the input the obs dims the constraints do not depend on
-    (INVARIANT_INPUTS: Run's x along the corridor)."""
+    (`invariant_inputs`: Run's x along the corridor)."""
     near_boundary: float = NEAR_BOUNDARY_DEFAULT
     """Report threshold on |c| for 'near the boundary' (see NEAR_BOUNDARY_DEFAULT)."""
     ensemble: int = 1
