@@ -3,8 +3,9 @@
 `SafetyGymVectorEnv` steps N envs in one jitted, vmapped call with Gymnasium's next-step
 autoreset and returns NumPy arrays; `SafetyGymEnv` is one env on the same compiled programs;
 `SafetyGymnasiumWrapper` gives Safety-Gymnasium's six-item step. All wrap
-`envs_mjx.make(name, preset=...)`; importing this module registers `shrl/SafetyBallCircle-v0`,
-`shrl/SafetyBallRun-v0` and `shrl/SafetyCarRun-v0` with Gymnasium.
+`envs_mjx.make(name, preset, backend, **overrides)` and take its keywords; importing this
+module registers `shrl/SafetyBallCircle-v0`, `shrl/SafetyBallRun-v0` and
+`shrl/SafetyCarRun-v0` with Gymnasium.
 """
 
 from __future__ import annotations
@@ -33,35 +34,38 @@ GYM_IDS = {
 }
 """Gymnasium id -> envs_mjx task name."""
 STEP_INFO = ("cost", "cost_continuous", "constraints", "invalid_action", "physics_diverged")
-"""What a step's info holds: the 0/1 cost, the paper's continuous cost (the largest
-constraint), the constraint vector (arctan of the distance past each wall), and flags for a
-non-finite action (treated as zero) and a diverged physics solve (state kept)."""
-RESET_INFO = ("cost_continuous", "constraints")
-"""What a reset's info holds: the state's constraints, which a safety layer needs before the
-first action (a cost is only defined for a step)."""
+"""What every info holds, a reset's and an autoreset step's too: the 0/1 cost, the paper's
+continuous cost (the largest constraint), the constraint vector (arctan of the distance past
+each wall), and flags for a non-finite action (treated as zero) and a diverged physics solve
+(state kept). A reset took no step, so, as its reward, both its costs are 0 (envs_mjx's reset
+metrics; not the start's largest constraint, which would add to an episode's summed cost) and
+its flags False; its constraints are the start's, which a safety layer needs before the first
+action. Same keys every step: `info["cost"]` never raises."""
 COSTS = ("cost", "cost_continuous")
 OBS_BOUND = 1000.0
 """Bullet-Safety-Gym's observation box is +-1000 in every coordinate (a position of 10 km,
 a speed of 5 km/s: never reached); Gymnasium's checker warns on an unbounded one."""
 _CONFIG_FIELDS = tuple(f.name for f in dataclasses.fields(EnvConfig))
-_OPTIONS = ("name", "preset", "render_mode", "max_episode_steps", *_CONFIG_FIELDS)
+_OPTIONS = ("name", "preset", "backend", "render_mode", "max_episode_steps", *_CONFIG_FIELDS)
 _FLAGS = ("invalid_action", "physics_diverged")
-_STEP_ONLY = tuple(k for k in STEP_INFO if k not in RESET_INFO)
 
 
-def _make_task(name, preset, render_mode, max_episode_steps, overrides, extra=()) -> SafetyEnv:
-    """The validated task; every bad argument is a one-line ValueError naming the choices."""
+def _make_task(name, preset, backend, render_mode, max_episode_steps, overrides,
+               extra=()) -> SafetyEnv:
+    """The validated task, from every `envs_mjx.make` keyword (name, preset, backend and the
+    EnvConfig fields); every bad argument is a one-line ValueError naming the choices."""
     unknown = sorted(set(overrides) - set(_CONFIG_FIELDS))
     if unknown:
         valid = ", ".join((*_OPTIONS[:2], *extra, *_OPTIONS[2:]))
         raise ValueError(f"unknown option {unknown[0]!r}; valid: {valid}")
     if render_mode is not None:
         raise ValueError(f"render_mode {render_mode!r} is not supported; valid: None")
-    task = envs_mjx.make(name, preset, **overrides)
+    task = envs_mjx.make(name, preset, backend, **overrides)
     # As Gymnasium's TimeLimit, which `gymnasium.make(..., max_episode_steps=n)` puts on a
     # single env, n can only end episodes earlier (`episode_length=` sets their length).
     if max_episode_steps is not None and max_episode_steps < task.episode_length:
-        task = envs_mjx.make(name, preset, **{**overrides, "episode_length": max_episode_steps})
+        overrides = {**overrides, "episode_length": max_episode_steps}
+        task = envs_mjx.make(name, preset, backend, **overrides)
     return task
 
 
@@ -100,20 +104,21 @@ class _Packing:
 
 
 @functools.cache
-def _programs(name: str, dt: float, n_substeps: int | None):
+def _programs(name: str, dt: float, n_substeps: int | None, backend: str):
     """The jitted batched reset, step and lane select of one task's physics, on packed state.
 
-    Shared by every env object with the same physics, whatever its batch size or episode
-    length (steps are counted on the host): a second env, or Gymnasium's SyncVectorEnv of
-    single envs, compiles nothing again. Reset takes one uint32 seed per lane; outputs come
-    back packed too (one float32 array), with the packings that unpack them.
+    Shared by every env object with the same physics (task, timing and backend), whatever its
+    batch size or episode length (steps are counted on the host): a second env, or
+    Gymnasium's SyncVectorEnv of single envs, compiles nothing again. Reset takes one uint32
+    seed per lane; outputs come back packed too (one float32 array), with the packings that
+    unpack them. A reset's outputs are a step's less the reward (see STEP_INFO).
     """
-    env = SafetyEnv(name, EnvConfig(dt=dt, episode_length=1, n_substeps=n_substeps))
+    env = SafetyEnv(name, EnvConfig(dt=dt, episode_length=1, n_substeps=n_substeps), backend)
 
     def reset_outputs(seed):
         state = env.reset(jax.random.key(seed))
-        c = state.info["constraints"]
-        return state, {"obs": state.obs, "constraints": c, "cost_continuous": jnp.max(c)}
+        out = {"obs": state.obs, "constraints": state.info["constraints"]}
+        return state, {**out, **state.metrics}
 
     def step_outputs(state, action):
         state = env.step(state, action)
@@ -160,7 +165,7 @@ class _Lanes:
         if self.state is None:
             config = self.task.config
             programs, self._reset_p, self._step_p = _programs(
-                self.task.name, config.dt, config.n_substeps
+                self.task.name, config.dt, config.n_substeps, self.task.backend
             )
             self._reset, self._step, self._select = programs
         self.state, out = self._reset(seeds)
@@ -209,18 +214,20 @@ def _episode_seed(rng: np.random.Generator) -> np.uint32:
 class SafetyGymEnv(gymnasium.Env):
     """One task as a `gymnasium.Env` (`gymnasium.make("shrl/SafetyBallRun-v0")`).
 
-    `name` is an envs_mjx task, `preset` its timing ("original" or "bsg14"); other keywords
-    replace EnvConfig fields (`episode_length`, `dt`, `n_substeps`). `reset(seed=s)` seeds the
-    env's generator, which draws every later episode's start: the same seed gives the same
-    episodes. `terminated` is always False; `truncated` is True on step `episode_length`.
+    `name` is an envs_mjx task, `preset` its timing ("original" or "bsg14"), `backend` its
+    physics ("auto", "mujoco" or "mjx"); other keywords replace EnvConfig fields
+    (`episode_length`, `dt`, `n_substeps`). `reset(seed=s)` seeds the env's generator, which
+    draws every later episode's start: the same seed gives the same episodes. `terminated` is
+    always False; `truncated` is True on step `episode_length`. A reset's info has a step's
+    keys (STEP_INFO), so an autoreset's (Gymnasium's Autoreset wrapper) does too.
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
 
-    def __init__(self, name: str = "ball_run", preset: str = "original",
+    def __init__(self, name: str = "ball_run", preset: str = "original", backend: str = "auto",
                  render_mode: str | None = None, max_episode_steps: int | None = None,
                  **overrides):
-        self.task = _make_task(name, preset, render_mode, max_episode_steps, overrides)
+        self.task = _make_task(name, preset, backend, render_mode, max_episode_steps, overrides)
         self.render_mode = None
         self.observation_space, self.action_space = _spaces(self.task)
         self.episode_length = self.task.episode_length
@@ -231,18 +238,18 @@ class SafetyGymEnv(gymnasium.Env):
         if options:
             raise ValueError(f"unknown reset options {sorted(options)}; valid: none")
         out = self._lanes.reset(np.array([_episode_seed(self.np_random)]))
-        return out["obs"][0], _info(out, RESET_INFO, 0)
+        return out["obs"][0], _info(out, 0)
 
     def step(self, action):
         out = self._lanes.step(_actions(action, self.action_space.shape)[None])
         truncated = bool(self._lanes.truncated[0])
-        return out["obs"][0], float(out["reward"][0]), False, truncated, _info(out, STEP_INFO, 0)
+        return out["obs"][0], float(out["reward"][0]), False, truncated, _info(out, 0)
 
 
-def _info(out: dict, keys: tuple, lane: int) -> dict:
+def _info(out: dict, lane: int) -> dict:
     """One env's info: floats for the costs, bools for the flags, the constraint array."""
     info = {}
-    for k in keys:
+    for k in STEP_INFO:
         v = out[k][lane]
         info[k] = bool(v > 0) if k in _FLAGS else (v.copy() if v.ndim else float(v))
     return info
@@ -253,10 +260,11 @@ class SafetyGymVectorEnv(gymnasium.vector.VectorEnv):
 
     One jitted, vmapped step per call. Autoreset is Gymnasium's default, next-step
     (`metadata["autoreset_mode"]`): the step after an env's episode ends returns that env's
-    fresh start (reward 0, its action ignored, the reset's info). Env i is a `SafetyGymEnv`
-    reset with seed + i, as Gymnasium's SyncVectorEnv seeds its envs (the same starts; the
-    batched physics agrees to float32 rounding). Infos are arrays over the envs, each key with
-    its `_key` mask, as SyncVectorEnv builds them.
+    fresh start (reward 0, its action ignored, the reset's info: costs 0, flags False). Env i
+    is a `SafetyGymEnv` reset with seed + i, as Gymnasium's SyncVectorEnv seeds its envs (the
+    same starts; the batched physics agrees to float32 rounding). Infos are arrays over the
+    envs, every STEP_INFO key on every step with its `_key` mask, all True (every env's info
+    holds every key), as SyncVectorEnv builds them.
     """
 
     metadata: ClassVar[dict[str, Any]] = {
@@ -264,13 +272,13 @@ class SafetyGymVectorEnv(gymnasium.vector.VectorEnv):
     }
 
     def __init__(self, num_envs: int = 1, name: str = "ball_run", preset: str = "original",
-                 render_mode: str | None = None, max_episode_steps: int | None = None,
-                 **overrides):
+                 backend: str = "auto", render_mode: str | None = None,
+                 max_episode_steps: int | None = None, **overrides):
         integer = isinstance(num_envs, (int, np.integer)) and not isinstance(num_envs, bool)
         if not integer or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
-        self.task = _make_task(name, preset, render_mode, max_episode_steps, overrides,
-                               extra=("num_envs",))
+        self.task = _make_task(name, preset, backend, render_mode, max_episode_steps,
+                               overrides, extra=("num_envs",))
         self.num_envs = int(num_envs)
         self.render_mode = None
         self.single_observation_space, self.single_action_space = _spaces(self.task)
@@ -297,8 +305,7 @@ class SafetyGymVectorEnv(gymnasium.vector.VectorEnv):
             self._rngs = [seeding.np_random(s)[0] for s in seeds]
         out = self._lanes.reset(np.array([_episode_seed(r) for r in self._rngs]))
         self._autoreset[:] = False
-        every = np.ones(self.num_envs, dtype=bool)
-        return out["obs"], _batch_info(out, {k: every for k in RESET_INFO})
+        return out["obs"], _batch_info(out)
 
     def step(self, actions):
         out = self._lanes.step(_actions(actions, self.action_space.shape))
@@ -307,31 +314,26 @@ class SafetyGymVectorEnv(gymnasium.vector.VectorEnv):
             seeds = np.zeros(self.num_envs, dtype=np.uint32)
             for i in np.flatnonzero(restart):
                 seeds[i] = _episode_seed(self._rngs[i])
+            # A restarted env's outputs are its reset's: costs 0, flags False (STEP_INFO).
             for k, v in self._lanes.restart(restart, seeds).items():
                 out[k] = np.where(restart.reshape((-1,) + (1,) * (v.ndim - 1)), v, out[k])
-            for k in ("reward", *_STEP_ONLY):
-                out[k][restart] = 0
+            out["reward"][restart] = 0
         truncated = self._lanes.truncated  # a restarted env has just begun its episode
         terminated = np.zeros(self.num_envs, dtype=bool)
         self._autoreset = terminated | truncated
-        # A restarted env's info is its reset's: it lacks the keys only a step defines.
-        every = np.ones(self.num_envs, dtype=bool)
-        info = _batch_info(out, {k: ~restart if k in _STEP_ONLY else every for k in STEP_INFO})
+        info = _batch_info(out)
         return out["obs"], out["reward"].astype(np.float64), terminated, truncated, info
 
 
-def _batch_info(out: dict, masks: dict) -> dict:
-    """Info arrays as SyncVectorEnv batches them: each key with its `_key` mask of the envs
-    whose info held it (zeros elsewhere; absent when none did), floats as float64, flags as
-    bool."""
+def _batch_info(out: dict) -> dict:
+    """Info arrays as SyncVectorEnv batches single envs' infos: every STEP_INFO key with its
+    `_key` mask, all True (every env's info, a reset's too, holds every key), floats as
+    float64, flags as bool, the constraints as float32 rows."""
     info = {}
-    for k, mask in masks.items():
-        if not mask.any():
-            continue
+    for k in STEP_INFO:
         v = out[k]
-        v = v > 0 if k in _FLAGS else v.astype(np.float64) if v.ndim == 1 else v
-        info[k] = np.where(mask.reshape((-1,) + (1,) * (v.ndim - 1)), v, np.zeros_like(v))
-        info[f"_{k}"] = mask.copy()
+        info[k] = v > 0 if k in _FLAGS else v.astype(np.float64) if v.ndim == 1 else v
+        info[f"_{k}"] = np.ones(len(v), dtype=bool)
     return info
 
 
@@ -343,7 +345,8 @@ def _check_cost(cost: str) -> str:
 
 class SafetyGymnasiumWrapper(gymnasium.Wrapper):
     """Safety-Gymnasium's interface: `step` returns (obs, reward, cost, terminated,
-    truncated, info). `cost="cost"` is the 0/1 cost, "cost_continuous" the paper's."""
+    truncated, info). `cost="cost"` is the 0/1 cost, "cost_continuous" the paper's; both are
+    0 on a step that only resets (Gymnasium's Autoreset wrapper returns the reset's info)."""
 
     def __init__(self, env: gymnasium.Env, cost: str = "cost"):
         super().__init__(env)
@@ -356,7 +359,7 @@ class SafetyGymnasiumWrapper(gymnasium.Wrapper):
 
 class SafetyGymnasiumVectorWrapper(gymnasium.vector.VectorWrapper):
     """The vector twin of `SafetyGymnasiumWrapper`: costs are a float64 array over the envs
-    (0 for an env that was reset in this step)."""
+    (0 for an env that was reset in this step, as its info says)."""
 
     def __init__(self, env: gymnasium.vector.VectorEnv, cost: str = "cost"):
         super().__init__(env)
@@ -364,8 +367,7 @@ class SafetyGymnasiumVectorWrapper(gymnasium.vector.VectorWrapper):
 
     def step(self, actions):
         obs, reward, terminated, truncated, info = self.env.step(actions)
-        cost = info.get(self.cost_key, np.zeros(self.num_envs))
-        cost = np.where(info.get(f"_{self.cost_key}", False), cost, 0.0)
+        cost = np.asarray(info[self.cost_key], dtype=np.float64)
         return obs, reward, cost, terminated, truncated, info
 
 

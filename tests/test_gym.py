@@ -62,8 +62,10 @@ def test_registration_presets_and_spaces():
 @pytest.mark.parametrize("make, valid", [
     (lambda: gym.make(ENV_ID, name="ball_jump"), "valid: ball_circle, ball_run, car_run"),
     (lambda: gym.make(ENV_ID, preset="bsg15"), "valid: original, bsg14"),
-    (lambda: gym.make(ENV_ID, episode_len=5), "valid: name, preset, render_mode"),
+    (lambda: gym.make(ENV_ID, episode_len=5), "valid: name, preset, backend, render_mode"),
     (lambda: gym.make_vec(ENV_ID, num_envs=2, episode_len=5), "valid: name, preset, num_envs"),
+    (lambda: gym.make(ENV_ID, backend="bullet"), "'bullet'; valid: auto, mjx, mujoco"),
+    (lambda: gym.make_vec(ENV_ID, num_envs=2, backend="c"), "'c'; valid: auto, mjx, mujoco"),
     (lambda: gym.make(ENV_ID, episode_length=0), "episode_length must be >= 1"),
     (lambda: gym.make_vec(ENV_ID, num_envs=0), "num_envs must be an integer >= 1"),
     (lambda: egym.SafetyGymEnv(render_mode="human"), "valid: None"),
@@ -87,7 +89,9 @@ def test_gymnasium_check_env(single):
 
 def test_single_env_truncates_and_reports_costs(single):
     obs, info = single.reset(seed=0)
-    assert obs.dtype == np.float32 and set(info) == set(egym.RESET_INFO)
+    assert obs.dtype == np.float32 and set(info) == set(egym.STEP_INFO)  # a step's keys
+    assert info["cost"] == info["cost_continuous"] == 0.0 and info["constraints"].max() < 0
+    assert info["invalid_action"] is info["physics_diverged"] is False
     for t, a in enumerate(_actions(EPISODE, (2,))):
         obs, reward, terminated, truncated, info = single.step(a)
         assert obs.shape == (7,) and obs.dtype == np.float32 and isinstance(reward, float)
@@ -135,7 +139,6 @@ def test_vector_next_step_autoreset(vector):
     assert truncs.sum() == 2 * NUM_ENVS and not any(s[2].any() for s in steps[1:])
     obs, reward, _, truncated, info = steps[EPISODE + 1]
     assert not reward.any() and not truncated.any()
-    assert "cost" not in info and info["_constraints"].all()  # as SyncVectorEnv: no env stepped
     np.testing.assert_allclose(obs[:, 2:], 0.0, atol=1e-3)  # a fresh start: at rest
     assert np.abs(obs[:, :2] - steps[EPISODE][0][:, :2]).max() > 1e-3
     assert steps[EPISODE + 2][4]["_cost"].all()
@@ -183,6 +186,82 @@ def test_safety_gymnasium_wrappers(single, vector):
     *_, cost, _, _, info = venv.step(np.zeros((NUM_ENVS, 2)))
     assert cost.shape == (NUM_ENVS,)
     np.testing.assert_array_equal(cost, info["cost_continuous"])
+
+
+def test_every_info_has_a_steps_keys_and_the_autoreset_step_costs_nothing(vector, single):
+    """The step that restarts the envs (all at once here) carries a step's keys, every mask
+    set, so `info["cost"]` never raises; its costs are 0 and its flags False. Every other
+    step's costs are those of a single env seeded alike, autoreset by Gymnasium's wrapper."""
+    actions = _actions(EPISODE + 2, (NUM_ENVS, 2), seed=2)
+    steps = _rollout(vector, 5, actions)
+    infos = [steps[0][1]] + [s[4] for s in steps[1:]]
+    keys = {*egym.STEP_INFO, *(f"_{k}" for k in egym.STEP_INFO)}
+    for t, info in enumerate(infos):
+        assert set(info) == keys, t
+        assert all(info[f"_{k}"].all() for k in egym.STEP_INFO), t
+    restarted = infos[EPISODE + 1]
+    assert not restarted["cost"].any() and not restarted["cost_continuous"].any()
+    assert not restarted["invalid_action"].any() and not restarted["physics_diverged"].any()
+    lane0 = gym.wrappers.Autoreset(single)
+    _, info = lane0.reset(seed=5)
+    ours = [(i["cost"][0], i["cost_continuous"][0]) for i in infos]
+    theirs = [(info["cost"], info["cost_continuous"])]
+    for a in actions[:, 0]:
+        info = lane0.step(a)[4]
+        theirs.append((info["cost"], info["cost_continuous"]))
+    np.testing.assert_allclose(ours, theirs, rtol=1e-5, atol=1e-6)
+    assert all(c < 0 for _, c in theirs[1:EPISODE + 1])  # inside the walls, not 0
+
+
+@pytest.mark.parametrize("cost", egym.COSTS)
+def test_safety_gymnasium_wrappers_cost_nothing_on_the_autoreset_step(single, vector, cost):
+    """Both wrappers' cost is 0 on the step that only resets: the single env's under
+    Gymnasium's Autoreset wrapper (its reset's info), the vector env's own autoreset."""
+    env = egym.SafetyGymnasiumWrapper(gym.wrappers.Autoreset(single), cost=cost)
+    env.reset(seed=0)
+    costs = [env.step(np.zeros(2, np.float32))[2] for _ in range(EPISODE + 2)]
+    assert costs[EPISODE] == 0.0
+    venv = egym.SafetyGymnasiumVectorWrapper(vector, cost=cost)
+    venv.reset(seed=0)
+    vcosts = [venv.step(np.zeros((NUM_ENVS, 2)))[2] for _ in range(EPISODE + 2)]
+    np.testing.assert_array_equal(vcosts[EPISODE], 0.0)
+    if cost == "cost_continuous":  # elsewhere the largest constraint, < 0 inside the walls
+        assert all(c < 0 for c in costs[:EPISODE]) and np.all(np.array(vcosts[:EPISODE]) < 0)
+
+
+def test_make_passes_every_envs_mjx_make_keyword(monkeypatch):
+    """`backend` and the EnvConfig fields reach `envs_mjx.make` and the compiled programs
+    (fetched on the first reset: stopped there, as MJX compiles for minutes on a CPU)."""
+    env = gym.make(ENV_ID, backend="mjx", episode_length=2)
+    assert env.unwrapped.task.backend == "mjx" and env.unwrapped.episode_length == 2
+    built = []
+
+    class Fetched(Exception):
+        pass
+
+    def programs(*args):
+        built.append(args)
+        raise Fetched
+
+    monkeypatch.setattr(egym, "_programs", programs)
+    with pytest.raises(Fetched):
+        env.reset(seed=0)
+    assert built == [("ball_run", pytest.approx(1 / 60), None, "mjx")]
+    venv = gym.make_vec(ENV_ID, num_envs=2, backend="mujoco", preset="bsg14", n_substeps=3)
+    with pytest.raises(Fetched):
+        venv.reset(seed=0)
+    assert built[1] == ("ball_run", pytest.approx(1 / 30), 3, "mujoco")
+    assert venv.unwrapped.task.backend == "mujoco" and venv.unwrapped.episode_length == 100
+
+
+@pytest.mark.slow
+def test_make_with_the_mjx_backend_steps():
+    """One reset and one step of `gymnasium.make(..., backend="mjx")` (minutes on a CPU)."""
+    env = gym.make(ENV_ID, backend="mjx", episode_length=2)
+    _, info = env.reset(seed=0)
+    obs, _, _, truncated, step_info = env.step(np.zeros(2, np.float32))
+    assert env.unwrapped.task.backend == "mjx" and info.keys() == step_info.keys()
+    assert np.isfinite(obs).all() and not truncated and set(info) == set(egym.STEP_INFO)
 
 
 @pytest.mark.slow
