@@ -9,15 +9,21 @@ a failure (exit 124); with `retries=N`, a command that ends with the watchdog's 
 code (75, shrl_jax/watchdog.py) is started again, at most N times, with the
 `retry_append` words added (for a run: `resume=true`, so it continues from its last
 checkpoint); `cores=` places the command on those cores (taskset), one XLA device each.
+
+The command runs in a session of its own: SIGTERM and SIGINT sent to the supervisor
+(a terminal's Ctrl-C, a cluster's preemption notice) are passed on to it once, so a run
+checkpoints and stops (exit 79, never restarted) instead of dying with the supervisor.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import signal
 import subprocess
 import sys
+import threading
 
 from experiments.cli import parse_overrides
 
@@ -59,6 +65,30 @@ def _die_with_parent() -> None:
     _PRCTL(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
 
 
+@contextlib.contextmanager
+def forward_signals(children):
+    """While entered, SIGTERM / SIGINT go to the processes `children()` returns instead
+    of ending this one; yields a list that holds the signals passed on (main thread
+    only; elsewhere nothing changes)."""
+    passed: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield passed
+        return
+
+    def handle(signum, frame):
+        passed.append(signum)
+        for child in children():
+            if child.poll() is None:
+                child.send_signal(signum)
+
+    previous = {sig: signal.signal(sig, handle) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield passed
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
 def supervise(cmd: list[str], cores: str | None = None, devices: int | None = None,
               timeout: float = 0.0, retries: int = 0, append: list[str] = (),
               stdout=None, env: dict | None = None, log=None) -> int:
@@ -74,15 +104,17 @@ def supervise(cmd: list[str], cores: str | None = None, devices: int | None = No
     for attempt in range(retries + 1):
         proc = subprocess.Popen(placed_command(cmd, cores), env=child_env, stdout=stdout,
                                 stderr=subprocess.STDOUT if stdout else None,
-                                preexec_fn=_die_with_parent if _PRCTL else None)
-        try:
-            code = proc.wait(timeout=timeout or None)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-            log(f"error: {' '.join(cmd)} exceeded {timeout:.0f} s and was killed")
-            return 124
-        if code != HANG_EXIT_CODE or attempt == retries:
+                                preexec_fn=_die_with_parent if _PRCTL else None,
+                                start_new_session=True)
+        with forward_signals(lambda: [proc]) as stopped:
+            try:
+                code = proc.wait(timeout=timeout or None)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+                log(f"error: {' '.join(cmd)} exceeded {timeout:.0f} s and was killed")
+                return 124
+        if code != HANG_EXIT_CODE or attempt == retries or stopped:
             return code
         log(f"launch: hang detected, restarting ({attempt + 1}/{retries})")
         cmd = cmd + [w for w in append if w not in cmd]

@@ -42,6 +42,8 @@ from pathlib import Path
 import numpy as np
 
 from experiments.cli import parse_overrides
+from shrl_jax.preemption import PREEMPTED_EXIT_CODE
+from shrl_jax.run_lock import RunLock
 
 PAPER_ALGOS = ("hiro", "safe_hiro", "trpo", "safe_trpo")
 PAPER_ENVS = ("ball_run", "ball_circle", "car_run")
@@ -82,6 +84,10 @@ DOCS = {
 }
 BACKENDS = ("local", "ray")
 
+SWEEP_LOCK = "sweep.lock"
+"""The sweep folder's lock, held while sweep.json and RESULTS.md are rewritten."""
+REPORT_LOCK_WAIT_S = 600.0
+"""How long a sweep waits for another invocation's report to be written."""
 LAST_FRACTION = 0.1
 """Final figures are each seed's mean over its last tenth of episodes."""
 
@@ -133,7 +139,8 @@ def core_groups(cores: list[int], per_cell: int) -> list[str]:
 
 
 def run_cells(cells, opts: dict, passthrough: list[str], out: Path, log=print) -> dict:
-    """Runs the unfinished cells on the chosen backend; returns {cell: seconds}."""
+    """Runs the unfinished cells on the chosen backend; returns {cell: seconds} and, if a
+    signal stopped the sweep, "stopped": its name."""
     jobs = cell_jobs(cells, opts, passthrough, out)
     if opts["backend"] == "ray":
         from experiments import ray_cells
@@ -143,40 +150,60 @@ def run_cells(cells, opts: dict, passthrough: list[str], out: Path, log=print) -
 
 
 def run_cells_locally(jobs: list[tuple], opts: dict, log=print) -> dict:
-    """Runs the cells `workers` at a time, each on `cell_cores` cores of its own."""
+    """Runs the cells `workers` at a time, each on `cell_cores` cores of its own.
+
+    A cell another process is running (its run directory's lock is held: a second sweep
+    on the same folder) is left to it. SIGTERM / SIGINT pass on to the running cells,
+    which checkpoint and stop; no new cell starts."""
+    import signal
+
+    from experiments.launch import forward_signals
     from experiments.ray_cells import CELL_RETRIES  # shared with Ray; imports no Ray
+    from shrl_jax.run_lock import RunLock
 
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [0]
     free = core_groups(cores, opts["cell_cores"])[:max(1, opts["workers"])]
     timings = {}
     running: dict[str, tuple] = {}
-    while jobs or running:
-        while jobs and free:
-            name, words, path, log_path = jobs.pop(0)
-            group = free.pop(0)
-            if (path / "config.json").exists():
-                words = [*words, "resume=true"]
-            cmd = [sys.executable, "-m", "experiments.launch", f"cores={group}",
-                   f"timeout={opts['cell_timeout']}", f"retries={CELL_RETRIES}",
-                   "retry_append=resume=true", "--",
-                   sys.executable, "-m", "experiments.run", *words]
-            path.mkdir(parents=True, exist_ok=True)
-            logf = log_path.open("a")
-            log(f"[sweep] start {name.replace('__', ' ')} on core {group}: {' '.join(words)}")
-            proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT)
-            running[group] = (proc, name, path, log_path, time.time(), logf)
-        time.sleep(2.0)
-        for group, (proc, name, path, log_path, start, logf) in list(running.items()):
-            if proc.poll() is None:
-                continue
-            logf.close()
-            del running[group]
-            free.append(group)
-            took = time.time() - start
-            timings[name] = round(took, 1)
-            state = "done" if is_done(path) else f"FAILED ({proc.returncode})"
-            log(f"[sweep] {state} {name.replace('__', ' ')} in {took / 60:.1f} min "
-                f"(log: {log_path})")
+    with forward_signals(lambda: [r[0] for r in running.values()]) as stopped:
+        while jobs or running:
+            while jobs and free and not stopped:
+                name, words, path, log_path = jobs.pop(0)
+                lock = RunLock(path)
+                if lock.is_held_elsewhere():
+                    log(f"[sweep] skip {name.replace('__', ' ')}: in use by "
+                        f"{lock.holder()}")
+                    continue
+                group = free.pop(0)
+                if (path / "config.json").exists():
+                    words = [*words, "resume=true"]
+                cmd = [sys.executable, "-m", "experiments.launch", f"cores={group}",
+                       f"timeout={opts['cell_timeout']}", f"retries={CELL_RETRIES}",
+                       "retry_append=resume=true", "--",
+                       sys.executable, "-m", "experiments.run", *words]
+                path.mkdir(parents=True, exist_ok=True)
+                logf = log_path.open("a")
+                log(f"[sweep] start {name.replace('__', ' ')} on core {group}: "
+                    f"{' '.join(words)}")
+                proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT,
+                                        start_new_session=True)
+                running[group] = (proc, name, path, log_path, time.time(), logf)
+            time.sleep(0.5 if stopped else 2.0)
+            for group, (proc, name, path, log_path, start, logf) in list(running.items()):
+                if proc.poll() is None:
+                    continue
+                logf.close()
+                del running[group]
+                free.append(group)
+                took = time.time() - start
+                timings[name] = round(took, 1)
+                state = "done" if is_done(path) else f"FAILED ({proc.returncode})"
+                if proc.returncode == PREEMPTED_EXIT_CODE:
+                    state = "stopped (resumable)"
+                log(f"[sweep] {state} {name.replace('__', ' ')} in {took / 60:.1f} min "
+                    f"(log: {log_path})")
+    if stopped:
+        timings["stopped"] = signal.Signals(stopped[0]).name
     return timings
 
 
@@ -509,7 +536,9 @@ def write_report(out: Path, opts: dict, envs, algos, timings: dict, log=print,
           if invocations else []),
         "",
     ]
-    (out / "RESULTS.md").write_text("\n".join(lines))
+    from shrl_jax.run_files import atomic_write
+
+    atomic_write(out / "RESULTS.md", "\n".join(lines))
     log(f"[sweep] wrote {out}/RESULTS.md and {out}/figure3.png")
 
 
@@ -574,22 +603,32 @@ def main(argv: list[str]) -> int:
     def record() -> dict:
         return json.loads(timings_path.read_text()) if timings_path.exists() else {}
 
+    from shrl_jax.run_files import atomic_write
+
+    stopped = None
     if not opts["report"]:
         start = time.time()
         cells = [(e, a) for e in envs for a in algos]
         new = run_cells(cells, opts, passthrough, out)
+        stopped = new.pop("stopped", None)
         wall = time.time() - start
-        # Re-read just before writing: another invocation may share this folder.
-        rec = record()
-        rec.setdefault("cells_s", {}).update(new)
-        rec.setdefault("invocations", []).append(
-            {"argv": argv, "wall_s": round(wall, 1), "cells": sorted(new),
-             "started": round(start, 1), "finished": round(start + wall, 1)})
-        timings_path.write_text(json.dumps(rec, indent=2) + "\n")
+        # Another invocation may share this folder: read, change and write under its lock.
+        with RunLock(out, SWEEP_LOCK).acquire(wait_s=REPORT_LOCK_WAIT_S):
+            rec = record()
+            rec.setdefault("cells_s", {}).update(new)
+            rec.setdefault("invocations", []).append(
+                {"argv": argv, "wall_s": round(wall, 1), "cells": sorted(new),
+                 "started": round(start, 1), "finished": round(start + wall, 1)})
+            atomic_write(timings_path, json.dumps(rec, indent=2) + "\n")
         print(f"[sweep] wall-clock of this invocation: {wall / 60:.1f} min", flush=True)
-    rec = record()
-    write_report(out, opts, envs, algos, rec.get("cells_s", {}),
-                 invocations=[i for i in rec.get("invocations", []) if i["cells"]])
+    with RunLock(out, SWEEP_LOCK).acquire(wait_s=REPORT_LOCK_WAIT_S):
+        rec = record()
+        write_report(out, opts, envs, algos, rec.get("cells_s", {}),
+                     invocations=[i for i in rec.get("invocations", []) if i["cells"]])
+    if stopped:
+        print(f"[sweep] stopped by {stopped}: the cells checkpointed; run the same command "
+              "again to continue", file=sys.stderr, flush=True)
+        return PREEMPTED_EXIT_CODE
     failed = [f"{e} {a}" for e in envs for a in algos if not is_done(cell_dir(out, e, a))]
     if failed and not opts["report"]:
         print(f"error: unfinished cells: {', '.join(failed)} (run again to resume them)",

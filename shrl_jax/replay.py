@@ -74,3 +74,25 @@ def add_masked(state: ReplayState, batch: Any, mask: jax.Array):
     return ReplayState(
         data=data, pos=(state.pos + n) % cap, size=jnp.minimum(state.size + n, cap)
     )
+
+
+def grow(state: ReplayState, capacity: int, batch_dims: int = 0) -> ReplayState:
+    """The same buffer with `capacity` slots (more than it has), as if it had been made
+    that large: what a run extended past the length that capped its buffer restores.
+
+    A capped buffer never overwrote (its capacity was what the run could write), so its
+    data keeps its slots and the next write goes after the last one (`pos = size`, where
+    a full buffer's `pos` had wrapped to 0). `batch_dims` leading axes (the seed axis of
+    a runner's state) come before the slot axis.
+    """
+    axis = batch_dims
+    old = jax.tree.leaves(state.data)[0].shape[axis]
+    if capacity < old:
+        raise ValueError(f"a replay buffer cannot shrink ({old} -> {capacity} slots)")
+
+    def pad(x):
+        widths = [(0, 0)] * x.ndim
+        widths[axis] = (0, capacity - old)
+        return jnp.pad(x, widths)
+
+    return ReplayState(data=jax.tree.map(pad, state.data), pos=state.size, size=state.size)

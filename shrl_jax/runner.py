@@ -14,9 +14,13 @@ A run directory:
     curve.png          return and cost vs env steps, mean and 95% CI over seeds (at the end)
     summary.json       written last: its presence marks the run complete
 
-Resuming restores the last checkpoint, drops metrics rows written after it, and runs the
-same chunks again, so a killed and resumed run ends with the same metrics as an
-uninterrupted one (wall_time_s aside).
+Resuming restores the newest intact checkpoint (`shrl_jax.checkpoint_sums`: a damaged
+one is set aside and the one before it used), drops metrics rows written after it, and
+runs the same chunks again, so a killed and resumed run ends with the same metrics as an
+uninterrupted one (wall_time_s aside). A resumed run may be longer than the saved one: its
+replay buffers, capped at the old length, grow as if made for the new one
+(`shrl_jax.replay.grow`). SIGTERM or SIGINT stop a run after its current chunk, saved
+(`shrl_jax.preemption`).
 
 Over several processes (`jax.distributed`, see `experiments.run`), each process holds its
 devices' seeds; process 0 alone writes and reads the run directory: it gathers every
@@ -26,7 +30,10 @@ it to the others. The other hosts need no shared filesystem.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
+import math
 import os
 import sys
 import time
@@ -38,7 +45,7 @@ import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from shrl_jax import configs
+from shrl_jax import checkpoint_sums, configs, replay
 from shrl_jax.live_log import LiveLogs, progress_bar, time_left
 from shrl_jax.registry import RunConfig, make_env, make_train, seed_keys
 from shrl_jax.run_files import (
@@ -52,8 +59,16 @@ from shrl_jax.run_files import (
     summarize,
     truncate_metrics,
 )
+from shrl_jax.preemption import Preempted, StopSignals, wait_for
 from shrl_jax.safety.shield import make_shield
-from shrl_jax.sharding import broadcast, gather, is_writer, seed_mesh, sharded_chunk
+from shrl_jax.sharding import (
+    broadcast,
+    broadcast_text,
+    gather,
+    is_writer,
+    seed_mesh,
+    sharded_chunk,
+)
 from shrl_jax.watchdog import Watchdog
 
 
@@ -78,6 +93,52 @@ def _data_to_key(tree, template):
         tree,
         template,
     )
+
+
+class _DropOrbaxThreadErrors(logging.Filter):
+    """Orbax logs a traceback for an exception of its writer threads, then raises it in
+    the caller, which reports it in one line: the logged copy is dropped."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "raised an exception" not in record.getMessage()
+
+
+@contextlib.contextmanager
+def _quiet_orbax_errors():
+    logger, drop = logging.getLogger("absl"), _DropOrbaxThreadErrors()
+    logger.addFilter(drop)
+    try:
+        yield
+    finally:
+        logger.removeFilter(drop)
+
+
+class CheckpointMismatch(ValueError):
+    """A checkpoint whose arrays do not fit the run's state (one line)."""
+
+
+def _fit(stored, template):
+    """The stored state in the template's shapes: equal leaves as they are, a replay
+    buffer with fewer slots grown (`replay.grow`; the template's leaves carry the seed
+    axis first); anything else that differs is an error (one line)."""
+
+    def same(x, want):
+        if tuple(x.shape) != tuple(want.shape) or np.dtype(x.dtype) != np.dtype(want.dtype):
+            raise CheckpointMismatch(
+                f"the checkpoint does not fit this run's state (an array saved as "
+                f"{x.dtype}{list(x.shape)}, this run's is {want.dtype}{list(want.shape)})")
+        return x
+
+    def fit(x, want):
+        if isinstance(x, replay.ReplayState):
+            slots = jax.tree.leaves(want.data)[0].shape[1]
+            if jax.tree.leaves(x.data)[0].shape[1] < slots:
+                x = replay.grow(x, slots, batch_dims=1)
+            return jax.tree.map(same, x, want)
+        return same(x, want)
+
+    return jax.tree.map(fit, stored, template,
+                        is_leaf=lambda n: isinstance(n, replay.ReplayState))
 
 
 class Run:
@@ -127,41 +188,73 @@ class Run:
         step = int(broadcast(np.int32(-1 if step is None else step)))
         return None if step < 0 else step
 
-    def _restore(self, keys):
+    def _read_intact(self) -> tuple[int, dict] | None:
+        """(step, stored tree) of the newest checkpoint that passes its checksums and
+        restores; the damaged ones newer than it are set aside, each with a line.
+        Process 0 only; None when no checkpoint is left."""
         import orbax.checkpoint as ocp
 
+        for step in sorted(self.ckpt.all_steps(), reverse=True):
+            why = checkpoint_sums.check(self.out, step)
+            tree = None
+            if why is None:
+                try:
+                    tree = self.ckpt.restore(step, args=ocp.args.StandardRestore())
+                except Exception as e:  # orbax reports damage as many kinds
+                    text = str(e).strip().splitlines()
+                    why = f"it does not restore ({text[0][:200] if text else type(e).__name__})"
+            if tree is not None:
+                return step, tree
+            where = checkpoint_sums.quarantine(self.out, step)
+            self.log(f"checkpoint {step} is damaged: {why}; moved to {where}, "
+                     "trying the one before it")
+            self.ckpt.reload()
+        return None
+
+    def _restore(self, keys, tree=None):
+        """(states, trainer steps done, training seconds) from a stored checkpoint tree
+        (process 0's, sent to every process), fitted to this run's state: leaves as
+        saved, replay buffers grown where this run is longer than the saved one."""
         template = self._abstract(keys)
-        leaves, treedef = jax.tree.flatten(jax.eval_shape(_key_to_data, template))
-        stored = {f"leaf_{i}": np.zeros(x.shape, x.dtype) for i, x in enumerate(leaves)
-                  if x.size}
-        tree = {
-            "state": stored,
-            "t": np.zeros((), np.int32),
-            "train_s": np.zeros((), np.float32),
-        }
-        if self.ckpt is not None:
-            tree = self.ckpt.restore(
-                self.ckpt.latest_step(), args=ocp.args.StandardRestore(tree)
-            )
-        tree = broadcast(tree)
-        # orbax cannot store zero-size arrays (e.g. MJX's empty actuator fields): rebuilt.
-        filled = [
-            self._place(tree["state"][f"leaf_{i}"] if x.size else np.zeros(x.shape, x.dtype))
-            for i, x in enumerate(leaves)
-        ]
+        data = jax.eval_shape(_key_to_data, template)
+        leaves, treedef = jax.tree.flatten(data)
+        if is_writer():
+            stored = [np.asarray(tree["state"][f"leaf_{i}"]) if x.size else
+                      np.zeros(x.shape, x.dtype) for i, x in enumerate(leaves)]
+            header = {"shapes": [list(a.shape) for a in stored],
+                      "t": int(tree["t"]), "train_s": float(tree["train_s"])}
+        else:
+            stored, header = None, None
+        header = json.loads(broadcast_text(json.dumps(header)))
+        if not is_writer():
+            stored = [np.zeros(tuple(shape), x.dtype)
+                      for shape, x in zip(header["shapes"], leaves)]
+        stored = broadcast(stored)
+        fitted = _fit(jax.tree.unflatten(treedef, stored), data)
+        filled = [self._place(np.asarray(x)) for x in jax.tree.leaves(fitted)]
         state = _data_to_key(jax.tree.unflatten(treedef, filled), template)
-        return state, int(tree["t"]), float(tree["train_s"])
+        return state, header["t"], header["train_s"]
 
     def _place(self, x: np.ndarray) -> jax.Array:
         """A host array of every seed, split over the seed mesh (each process its part)."""
         return jax.make_array_from_callback(x.shape, self.sharding, lambda index: x[index])
 
+    def _resume_point(self, keys):
+        """(states, trainer steps, training seconds, checkpoint index) of the newest intact
+        checkpoint, or None where none is left (every process)."""
+        found = self._read_intact() if self.ckpt is not None else None
+        step = int(broadcast(np.int32(-1 if found is None else found[0])))
+        if step < 0:
+            return None
+        state, t, train_s = self._restore(keys, found[1] if found else None)
+        return state, t, train_s, step
+
     def load_latest(self):
-        """(states of every seed, trainer steps done) from the latest checkpoint."""
-        if self.latest_step() is None:
+        """(states of every seed, trainer steps done) from the newest intact checkpoint."""
+        found = self._resume_point(seed_keys(self.cfg))
+        if found is None:
             raise ValueError(f"no checkpoint in {self.out / 'checkpoints'}")
-        state, t, _ = self._restore(seed_keys(self.cfg))
-        return state, t
+        return found[0], found[1]
 
     def _save(self, index: int, state, t: int, train_s: float) -> None:
         import orbax.checkpoint as ocp
@@ -179,31 +272,42 @@ class Run:
             "t": np.asarray(t, np.int32),
             "train_s": np.asarray(train_s, np.float32),
         }
-        self.ckpt.save(index, args=ocp.args.StandardSave(tree))
-        self.ckpt.wait_until_finished()
+        with _quiet_orbax_errors():
+            self.ckpt.save(index, args=ocp.args.StandardSave(tree))
+            self.ckpt.wait_until_finished()
+        checkpoint_sums.write(self.out, index)
+        checkpoint_sums.prune(self.out, set(self.ckpt.all_steps()))
 
     # loop -----------------------------------------------------------------------------
-    def run(self, resume: bool = False) -> dict:
+    def run(self, resume: bool = False, stop: StopSignals | None = None) -> dict:
+        """Trains to the end (or from the newest intact checkpoint with `resume`) and
+        returns the summary; raises `Preempted` after saving when `stop` is requested."""
         cfg = self.cfg
+        stop = stop or StopSignals(self.log)
         keys = seed_keys(cfg)
         metrics_path = self.out / "metrics.csv"
         diag_path = self.out / "train_metrics.csv"
         n_chunk = cfg.chunk_iterations
-        latest = self.latest_step() if resume else None
-        if latest is not None:
-            state, t, train_s = self._restore(keys)
+        found = self._resume_point(keys) if resume else None
+        if found is not None:
+            state, t, train_s, step = found
             if is_writer():
                 truncate_metrics(metrics_path, t * cfg.num_envs)
                 truncate_metrics(diag_path, t * cfg.num_envs)
             self.log(
-                f"resumed from checkpoint {latest} at "
-                f"{t * cfg.num_envs:,} env steps per seed"
+                f"resumed from checkpoint {step} (chunk {math.ceil(t / n_chunk)} of "
+                f"{cfg.num_chunks}) at {t * cfg.num_envs:,} of {cfg.steps:,} env steps "
+                "per seed"
             )
         else:
+            if resume:
+                self.log("no intact checkpoint to resume from: starting from the beginning")
             state = self._init(self._replicated(keys))
             t, train_s = 0, 0.0
             if is_writer():
                 atomic_write(metrics_path, ",".join(CSV_COLUMNS) + "\n")
+                diag_path.unlink(missing_ok=True)
+        saved_t = t
 
         logs = None
         if is_writer():
@@ -212,28 +316,55 @@ class Run:
                             wandb=cfg.wandb, wandb_project=cfg.wandb_project,
                             config=configs.to_dict(cfg))
 
+        try:
+            return self._train(state, t, train_s, saved_t, logs, stop)
+        except Preempted:
+            raise  # closed on its way out
+        except BaseException:
+            self._close(logs, quiet=True)  # a fault: the files stay as they are
+            raise
+
+    def _train(self, state, t: int, train_s: float, saved_t: int, logs, stop) -> dict:
+        cfg = self.cfg
+        n_chunk = cfg.chunk_iterations
+        metrics_path = self.out / "metrics.csv"
+        diag_path = self.out / "train_metrics.csv"
+
+        def stop_here(halt: bool) -> None:
+            """Ends the run for a signal: its last chunk saved unless saved already."""
+            if not halt:
+                return
+            if t != saved_t:
+                self._save(math.ceil(t / n_chunk), state, t, train_s)
+            self._close(logs)
+            raise Preempted(stop.requested or "a signal", t * cfg.num_envs,
+                            saved=t > 0)
+
         t_compile = time.perf_counter()
         # A compile has its own bound and does not feed the chunks' adaptive deadline.
         with self.dog.guard(
             f"compile {cfg.algo} {cfg.env}", deadline_s=self.dog.first_deadline_s
         ):
-            compiled = self._chunk.lower(state, self._replicated(jnp.int32(t))).compile()
+            compiled = wait_for(
+                lambda: self._chunk.lower(state, self._replicated(jnp.int32(t))).compile())
         compile_s = time.perf_counter() - t_compile
         self.log(
             f"compiled the {n_chunk}-step chunk for {cfg.seeds} seed(s) on "
             f"{self.mesh.devices.size} device(s) in {compile_s:.1f} s"
         )
 
+        def run_chunk(state, t):
+            return jax.block_until_ready(compiled(state, self._replicated(jnp.int32(t))))
+
         recent: list[list] = []
         last_save = time.monotonic()
+        stop_here(self._decide(False, stop)[1])
         while t < cfg.iterations:
-            index = t // n_chunk
             start = time.perf_counter()
             with self.dog.guard(
-                f"chunk {index + 1}/{cfg.num_chunks} of {cfg.algo} {cfg.env}"
+                f"chunk {t // n_chunk + 1}/{cfg.num_chunks} of {cfg.algo} {cfg.env}"
             ):
-                state, metrics = compiled(state, self._replicated(jnp.int32(t)))
-                metrics = jax.block_until_ready(metrics)
+                state, metrics = wait_for(run_chunk, state, t)
             chunk_s = time.perf_counter() - start
             metrics = gather(metrics)
             done_steps = min(n_chunk, cfg.iterations - t)
@@ -254,23 +385,40 @@ class Run:
             train_s += chunk_s
             if logs is not None:
                 logs.chunk(t * cfg.num_envs, rows, CSV_COLUMNS, diag, keys)
-            if self._save_due(last_save, t >= cfg.iterations):
-                self._save(index + 1, state, t, train_s)
-                last_save = time.monotonic()
+            due = (t >= cfg.iterations
+                   or time.monotonic() - last_save >= cfg.checkpoint_s)
+            due, halt = self._decide(due, stop)
+            if due:
+                # numbered by chunks done, rounded up: a run extended after a partial
+                # last chunk numbers its next one past it
+                self._save(math.ceil(t / n_chunk), state, t, train_s)
+                last_save, saved_t = time.monotonic(), t
             recent = (recent + rows)[-max(1, cfg.seeds * cfg.num_envs * 2) :]
             self._progress(metrics, t, chunk_s, done_steps, recent)
+            if t < cfg.iterations:
+                stop_here(halt)
 
-        if self.ckpt is not None:
-            self.ckpt.close()
-        if logs is not None:
-            logs.close()
+        self._close(logs)
         return self._finish(compile_s, train_s)
 
-    def _save_due(self, last_save: float, final: bool) -> bool:
-        """Whether this chunk is checkpointed: the last one, or `checkpoint_s` after the
-        previous save, decided by process 0 (saving is collective)."""
-        due = final or time.monotonic() - last_save >= self.cfg.checkpoint_s
-        return bool(broadcast(np.int32(due)))
+    def _close(self, logs, quiet: bool = False) -> None:
+        """Closes the checkpoint manager and the live logs; `quiet` after a fault (a full
+        disk fails their last flush too, which must not hide the fault)."""
+        for close in (self.ckpt.close if self.ckpt is not None else None,
+                      logs.close if logs is not None else None):
+            if close is None:
+                continue
+            try:
+                close()
+            except Exception:
+                if not quiet:
+                    raise
+
+    def _decide(self, due: bool, stop: StopSignals) -> tuple[bool, bool]:
+        """(save this chunk, stop for a signal): process 0's answers on every process
+        (saving is collective; a signal that reached process 0 stops them all)."""
+        flags = broadcast(np.array([due, stop.requested is not None], np.int32))
+        return bool(flags[0]), bool(flags[1])
 
     def _replicated(self, tree):
         """`tree` (the same on every process) as arrays that every device holds: a jit

@@ -397,3 +397,153 @@ def test_overwrite_refuses_a_directory_that_is_not_a_run(tmp_path):
     with pytest.raises(SystemExit, match="not a run directory"):
         run_cli.main(["env=probe_bandit", f"out={tmp_path}", "overwrite=true"])
     assert (tmp_path / "precious.txt").exists()
+
+
+# --------------------------------------------------------------------------- faults
+def _popen(words, launcher: bool = False) -> subprocess.Popen:
+    prefix = [sys.executable, "-m", "experiments.launch", "--"] if launcher else []
+    return subprocess.Popen(
+        [*prefix, sys.executable, "-m", "experiments.run", *words],
+        env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _wait_for_chunks(proc: subprocess.Popen, n: int) -> list[str]:
+    lines = []
+    for line in proc.stdout:
+        lines.append(line)
+        if sum("env steps/s" in x for x in lines) == n:
+            return lines
+    raise AssertionError("the run ended first:\n" + "".join(lines[-20:]))
+
+
+def test_one_writer_and_sigterm_checkpoints_for_a_resume_to_the_same_metrics(
+        reference, tmp_path):
+    """A second process on a running run's directory gets a one-line error naming the
+    holder; SIGTERM to its supervisor (experiments.launch passes it on) makes the run
+    save the chunk it is in, though checkpoint_s would not have saved it, and exit 79;
+    the resume ends where the uninterrupted run did."""
+    out = tmp_path / "preempted"
+    args = [a for a in ARGS if not a.startswith("checkpoint_s=")] + ["checkpoint_s=1e9"]
+    proc = _popen([*args, f"out={out}"], launcher=True)
+    try:
+        _wait_for_chunks(proc, 1)
+        with pytest.raises(SystemExit, match=r"is in use by pid \d+ on .* since") as info:
+            run_cli.main([f"out={out}", "resume=true"])
+        assert "\n" not in str(info.value)
+        os.kill(proc.pid, signal.SIGTERM)
+        rest, _ = proc.communicate(timeout=TIMEOUT)
+    finally:
+        proc.kill()
+    assert proc.returncode == 79, rest[-2000:]
+    assert "SIGTERM received" in rest and "Traceback" not in rest
+    assert f"continue with: python -m experiments.run out={out} resume=true" in rest
+    assert not (out / "summary.json").exists()
+    saved = [int(p.name) for p in (out / "checkpoints").iterdir() if p.name.isdigit()]
+    assert saved and max(saved) < 12  # stopped early, and saved where it stopped
+    resumed = _run([f"out={out}", "resume=true"])
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert f"resumed from checkpoint {max(saved)} (chunk {max(saved)} of 12)" in resumed.stdout
+    assert _without_wall_time(_rows(out)) == _without_wall_time(_rows(reference[0]))
+
+
+def test_a_second_signal_exits_at_once(tmp_path):
+    out = tmp_path / "twice"
+    proc = _popen([*ARGS, "steps=2400000", f"out={out}"])
+    try:
+        _wait_for_chunks(proc, 1)
+        os.kill(proc.pid, signal.SIGINT)
+        for line in proc.stdout:
+            if "SIGINT received" in line:
+                break
+        os.kill(proc.pid, signal.SIGINT)
+        rest, _ = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 128 + signal.SIGINT, rest[-2000:]
+    assert "second SIGINT: exiting now" in rest
+
+
+def test_a_finished_run_extends_to_a_longer_one(reference, tmp_path):
+    """resume=true steps=<more>: the same rows as a run launched at the longer length
+    (TD3's replay buffer, capped at the shorter run's length, grows on restore)."""
+    out = tmp_path / "short"
+    assert run_cli.main([*ARGS, "steps=1200", f"out={out}"]) == 0
+    with pytest.raises(SystemExit, match="steps=600 is less than the run being resumed"):
+        run_cli.main([f"out={out}", "resume=true", "steps=600"])
+    assert run_cli.main([f"out={out}", "resume=true", "steps=2400"]) == 0
+    assert json.loads((out / "config.json").read_text())["steps"] == 2400
+    assert _without_wall_time(_rows(out)) == _without_wall_time(_rows(reference[0]))
+    a = (out / "train_metrics.csv").read_text()
+    assert a == (reference[0] / "train_metrics.csv").read_text()
+    assert json.loads((out / "summary.json").read_text())["env_steps_per_seed"] == 2400
+
+
+def _copy_unfinished(ref_out: Path, dest: Path) -> Path:
+    import shutil
+
+    shutil.copytree(ref_out, dest)
+    (dest / "summary.json").unlink()
+    return dest
+
+
+def _cut_short(step_dir: Path) -> None:
+    data = max((p for p in step_dir.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+    data.write_bytes(data.read_bytes()[: data.stat().st_size // 2])
+
+
+def test_a_damaged_newest_checkpoint_is_set_aside_and_the_one_before_used(
+        reference, tmp_path, capsys):
+    out = _copy_unfinished(reference[0], tmp_path / "damaged")
+    _cut_short(out / "checkpoints" / "12")
+    assert run_cli.main([f"out={out}", "resume=true"]) == 0
+    text = capsys.readouterr().out
+    assert "checkpoint 12 is damaged:" in text and "trying the one before it" in text
+    assert "resumed from checkpoint 11 (chunk 11 of 12) at 2,200 of 2,400" in text
+    assert [p.name.split("-")[0] for p in (out / "damaged_checkpoints").iterdir()] == ["12"]
+    assert _without_wall_time(_rows(out)) == _without_wall_time(_rows(reference[0]))
+    # with every checkpoint damaged the run starts again, and says so
+    out = _copy_unfinished(reference[0], tmp_path / "all_damaged")
+    for step in ("11", "12"):
+        _cut_short(out / "checkpoints" / step)
+    assert run_cli.main([f"out={out}", "resume=true"]) == 0
+    assert "no intact checkpoint to resume from" in capsys.readouterr().out
+    assert _without_wall_time(_rows(out)) == _without_wall_time(_rows(reference[0]))
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A real filesystem of 640 KiB (tmpfs), where mounting is allowed (root)."""
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    made = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=640k", "tmpfs", str(mnt)],
+                          capture_output=True, check=False)
+    if made.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {made.stderr.decode().strip()}")
+    yield mnt
+    subprocess.run(["umount", "-l", str(mnt)], check=False)
+
+
+def test_a_full_disk_is_one_line_and_leaves_the_run_resumable(reference, small_disk):
+    out = small_disk / "run"
+    proc = _run([*ARGS, f"out={out}"])
+    assert proc.returncode == 1, proc.stdout[-2000:]
+    assert "Traceback" not in proc.stdout + proc.stderr
+    err = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert err[-1].startswith("error: No space left on device"), err[-5:]
+    assert f"{out} is resumable" in err[-1] and len(err) == 1, err
+    assert not (out / "summary.json").exists()
+    # the resume on the still-full disk is one line too, then room makes it complete
+    again = _run([f"out={out}", "resume=true"])
+    assert again.returncode == 1 and "Traceback" not in again.stdout + again.stderr
+    subprocess.run(["mount", "-o", "remount,size=8m", str(small_disk)], check=True)
+    done = _run([f"out={out}", "resume=true"])
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert _without_wall_time(_rows(out)) == _without_wall_time(_rows(reference[0]))
+
+
+def test_a_read_only_folder_is_one_line(small_disk):
+    subprocess.run(["mount", "-o", "remount,ro", str(small_disk)], check=True)
+    proc = _run([*ARGS, f"out={small_disk / 'run'}"])
+    assert proc.returncode == 1
+    err = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert err == [f"error: Read-only file system ({small_disk / 'run'})"], err

@@ -371,3 +371,21 @@ def test_compare_bad_input_is_one_line(tmp_path):
         with pytest.raises(SystemExit) as e:
             compare.main(args)
         assert word in str(e.value) and "\n" not in str(e.value)
+
+
+def test_a_cell_another_process_runs_is_left_to_it(tmp_path):
+    """Two sweeps on one folder: a cell whose run directory is locked (its run is going
+    on in the other) is not started a second time."""
+    from shrl_jax.run_lock import RunLock
+
+    path = tmp_path / "probe_bandit__td3"
+    held = RunLock(path).acquire()
+    try:
+        logs: list[str] = []
+        job = ("probe_bandit__td3", ["env=probe_bandit"], path, tmp_path / "cell.log")
+        timings = sweep.run_cells_locally(
+            [job], {"cell_cores": 1, "workers": 1, "cell_timeout": 60}, log=logs.append)
+        assert timings == {} and not (tmp_path / "cell.log").exists()
+        assert logs[0].startswith(f"[sweep] skip probe_bandit td3: in use by pid {os.getpid()}")
+    finally:
+        held.release()
