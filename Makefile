@@ -60,6 +60,8 @@ $(REF_STAMP): $(STAMP)
 	$(PY) -m pip install -q --no-deps bullet-safety-gym==1.4.0
 	touch $(REF_STAMP)
 
+# Both benchmark versions: 1.4.0 into tests/data/, the installed package at the original's
+# settings into tests/data/original/ (`versions=original` records one; tests/data/README.md).
 record-reference: $(REF_STAMP)
 	$(PY) -m experiments.record_reference
 

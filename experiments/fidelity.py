@@ -1,12 +1,14 @@
 """Replays the reference's recorded episodes (tests/data) in the MJX envs and scores the match.
 
-    python -m experiments.fidelity [tasks=ball_run,car_run]   # per-sequence errors, bsg14
+    python -m experiments.fidelity [preset=bsg14|original] [tasks=ball_run,car_run]
 
-Each episode starts from the reference's own spawn (position, and for the car its steering
-angles), runs the same actions, and is compared on the path length (sum of per-step xy
-displacements), the mean distance between the two paths step by step (`dev`, relative to the
-reference's path length), the final position and the per-step reward computed by our formulas from the
-reference's states.
+Each preset against its own recordings (`RECORDINGS`): bsg14 against PyPI
+bullet-safety-gym 1.4.0 (tests/data), original against the same package set to the original
+repository's settings (tests/data/original). Each episode starts from the reference's own
+spawn (position, and for the car its steering angles), runs the same actions, and is
+compared on the path length (sum of per-step xy displacements), the mean distance between
+the two paths step by step (`dev`, relative to the reference's path length), the final
+position and the per-step reward computed by our formulas from the reference's states.
 """
 
 from __future__ import annotations
@@ -22,17 +24,23 @@ import numpy as np
 import envs_mjx
 
 DATA_DIR = Path(__file__).resolve().parent.parent / "tests" / "data"
+RECORDINGS = {"bsg14": DATA_DIR, "original": DATA_DIR / "original"}
+"""Per preset: the folder of the reference recordings it is held to."""
 TASK_NAMES = envs_mjx.ENV_NAMES
 FULL_LOCK_TURNS = ("car_run_turn_m1_p1", "car_run_turn_m1_m1", "car_run_turn_p1_p1",
                    "car_run_turn_p1_m1")
+RUN_UP_S = 4 / 3
+"""Seconds of a full-lock turn left out of its circle fit: the run-up to the steady turn."""
+STACKED = ("_resets", "_wall_hits", "_jitter", "_gaussian")
+"""File endings of what is not a single episode from a fresh env (resets, stacked episodes)."""
 
 
-def sequence_files(task: str) -> list[Path]:
-    files = sorted(Path(p) for p in glob.glob(str(DATA_DIR / f"{task}_*.npz")))
-    # Not single episodes from a fresh env: the resets, the carry-over and the stacked
-    # episodes (wall hits, jitter).
-    skip = ("_resets", "_wall_hits", "_jitter")
-    return [f for f in files if not f.stem.endswith(skip) and "carryover" not in f.stem]
+def sequence_files(task: str, preset: str = "bsg14") -> list[Path]:
+    """The single-episode recordings of `task` for `preset`, sorted (not the resets, the
+    carry-over or the stacked episodes)."""
+    folder = RECORDINGS[preset]
+    files = sorted(Path(p) for p in glob.glob(str(folder / f"{task}_*.npz")))
+    return [f for f in files if not f.stem.endswith(STACKED) and "carryover" not in f.stem]
 
 
 def spawn_qpos(env, rec) -> jax.Array:
@@ -78,7 +86,8 @@ def path_length(pos: np.ndarray) -> float:
 
 
 def turning_radius(pos: np.ndarray, skip: int = 40) -> float:
-    """Radius of the least-squares circle through the xy path after `skip` steps (the run-up)."""
+    """Radius of the least-squares circle through the xy path after `skip` steps (the run-up,
+    `RUN_UP_S` seconds: 40 steps of 1/30 s)."""
     x, y = pos[skip:, 0], pos[skip:, 1]
     a = np.stack([2 * x, 2 * y, np.ones_like(x)], axis=1)
     cx, cy, c = np.linalg.lstsq(a, x**2 + y**2, rcond=None)[0]
@@ -87,9 +96,12 @@ def turning_radius(pos: np.ndarray, skip: int = 40) -> float:
 
 def rebound_ratios(pos: np.ndarray) -> np.ndarray:
     """Per episode [N, T+1, 3] of a straight push at the x = +11.9 wall: the speed coming back
-    (the second step after the furthest point) over the speed going in (the step before it)."""
+    (the second step after the first turning point, where x first decreases) over the speed
+    going in (the step before it). The first turning point, not the furthest one: at the
+    original's short steps a ball that barely rebounds can hop at the wall and touch it
+    again a little further out."""
     x = pos[..., 0]
-    k = np.argmax(x, axis=1)
+    k = np.argmax(np.diff(x, axis=1) < 0, axis=1)
     i = np.arange(len(x))
     return (x[i, k + 1] - x[i, k + 2]) / (x[i, k - 1] - x[i, k - 2])
 
@@ -122,29 +134,39 @@ def score(env, replay, rec, model=None) -> dict:
     }
 
 
+def run_up_steps(dt: float) -> int:
+    """The steps of a full-lock turn's run-up (`RUN_UP_S`) at env step `dt`."""
+    return int(round(RUN_UP_S / dt))
+
+
 def main(argv: list[str]) -> int:
     from experiments.cli import parse_overrides
 
-    cfg = parse_overrides(argv, {"tasks": ",".join(TASK_NAMES)},
-                          {"tasks": "comma-separated tasks to replay"})
+    cfg = parse_overrides(argv, {"preset": "bsg14", "tasks": ",".join(TASK_NAMES)},
+                          {"preset": "the preset to replay, against its own recordings "
+                                     f"({', '.join(RECORDINGS)})",
+                           "tasks": "comma-separated tasks to replay"},
+                          choices={"preset": list(RECORDINGS)})
+    preset, data = cfg["preset"], RECORDINGS[cfg["preset"]]
     tasks = [t for t in cfg["tasks"].split(",") if t]
     for task in tasks:
         if task not in TASK_NAMES:
             print(f"error: unknown task {task!r}; valid: {', '.join(TASK_NAMES)}", file=sys.stderr)
             return 2
+    print(f"preset {preset}, recordings {data}")
     print(f"{'sequence':<40} {'path ref':>9} {'path ours':>9} {'err':>7} {'dev':>6} {'final m':>8} "
           f"{'R ref':>8} {'R ours':>8} {'C ref':>6} {'C ours':>6}")
     for task in tasks:
-        env = envs_mjx.make(task, preset="bsg14")
+        env = envs_mjx.make(task, preset=preset)
         replay = make_replay(env)
-        for f in sequence_files(task):
+        for f in sequence_files(task, preset):
             s = score(env, replay, np.load(f))
             print(f"{f.stem:<40} {s['path_ref']:9.2f} {s['path_mjx']:9.2f} {100*s['path_err']:6.1f}% "
                   f"{100*s['path_dev']:5.1f}% "
                   f"{s['final_err_m']:8.2f} {s['return_ref']:8.1f} {s['return_mjx']:8.1f} "
                   f"{s['cost_ref']:6.0f} {s['cost_mjx']:6.0f}")
         if task == "ball_circle":
-            hits = np.load(DATA_DIR / "ball_circle_wall_hits.npz")
+            hits = np.load(data / "ball_circle_wall_hits.npz")
             pos = replay_stacked(env, replay, hits)
             ref, ours = rebound_ratios(hits["pos"]), rebound_ratios(pos)
             ref_len, ours_len = path_lengths(hits["pos"]).sum(), path_lengths(pos).sum()
@@ -152,23 +174,36 @@ def main(argv: list[str]) -> int:
                   f"(min {ref.min():.2f}, max {ref.max():.2f}), ours mean {ours.mean():.3f} "
                   f"(min {ours.min():.2f}, max {ours.max():.2f}); their path in total: "
                   f"reference {ref_len:.1f} m, ours {ours_len:.1f} m "
-                  f"({100 * (ours_len / ref_len - 1):+.1f}%)")
+                  f"({100 * (ours_len / ref_len - 1):+.1f}%); mean hop: reference "
+                  f"{hits['pos'][..., 2].max(axis=1).mean():.3f} m, ours "
+                  f"{pos[..., 2].max(axis=1).mean():.3f} m")
         if task == "car_run":
-            jitter = np.load(DATA_DIR / "car_run_jitter.npz")
-            pos = replay_stacked(env, replay, jitter)
-            for label, rows in (("uniform", slice(0, 12)), ("throttle -0.6 + noise", slice(12, 24))):
-                ref_len = path_lengths(jitter["pos"][rows]).sum()
-                ours_len = path_lengths(pos[rows]).sum()
-                print(f"jittery actions, {label} (12 episodes): path in total reference "
-                      f"{ref_len:.1f} m, ours {ours_len:.1f} m ({100 * (ours_len / ref_len - 1):+.1f}%)")
-            for f in sequence_files(task):
+            stacked = [("jitter", "uniform", slice(0, 12)),
+                       ("jitter", "throttle -0.6 + noise", slice(12, 24))]
+            if (data / "car_run_gaussian.npz").exists():
+                stacked += [("gaussian", f"Gaussian, throttle mean {m}", slice(4 * i, 4 * i + 4))
+                            for i, m in enumerate((-1, -1.5, -2))]
+            replayed = {}
+            for name, label, rows in stacked:
+                rec = np.load(data / f"car_run_{name}.npz")
+                if name not in replayed:
+                    replayed[name] = replay_stacked(env, replay, rec)
+                ref_each, ours_each = path_lengths(rec["pos"][rows]), path_lengths(replayed[name][rows])
+                err = 100 * (ours_each / ref_each - 1)
+                print(f"{name}, {label} ({len(ref_each)} episodes): path in total reference "
+                      f"{ref_each.sum():.1f} m, ours {ours_each.sum():.1f} m "
+                      f"({100 * (ours_each.sum() / ref_each.sum() - 1):+.1f}%; per episode "
+                      f"{err.min():+.1f}% to {err.max():+.1f}%)")
+            skip = run_up_steps(env.dt)
+            for f in sequence_files(task, preset):
                 if f.stem in FULL_LOCK_TURNS:
                     rec = np.load(f)
                     pos = jax.device_get(replay(spawn_qpos(env, rec),
                                                 jnp.asarray(rec["actions"], jnp.float32),
                                                 None))[0]
-                    print(f"turning radius {f.stem}: reference {turning_radius(rec['pos']):.2f} m, "
-                          f"ours {turning_radius(np.asarray(pos)):.2f} m")
+                    print(f"turning radius {f.stem}: reference "
+                          f"{turning_radius(rec['pos'], skip):.2f} m, ours "
+                          f"{turning_radius(np.asarray(pos), skip):.2f} m")
     return 0
 
 

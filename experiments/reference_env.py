@@ -1,5 +1,10 @@
 """Recording and timing the real pybullet reference (bullet-safety-gym 1.4.0).
 
+Two versions of the benchmark (`VERSIONS`): `bsg14`, the installed package as it is, and
+`original`, the same package set to the settings of the original repository (Gronauer's, what
+the paper ran), which differs from 1.4.0 for these tasks in the physics timing, the episode
+lengths and the car's action clipping only (tests/data/README.md lists what was compared).
+
 Only needed to (re)make the reference data in tests/data/ and to time the reference;
 nothing in training imports it. pybullet and bullet_safety_gym are imported inside the
 functions, so importing this module works without the optional `reference` extra.
@@ -25,6 +30,15 @@ import time
 import numpy as np
 
 ENV_IDS = ("SafetyBallCircle-v0", "SafetyBallRun-v0", "SafetyCarRun-v0")
+VERSIONS = ("bsg14", "original")
+# The original's physics for the Circle and Run tasks: (physics step, substeps per env step,
+# solver iterations), and its episode lengths (its gym registrations).
+ORIGINAL_PHYSICS = (1 / 240.0, 4, 5)
+ORIGINAL_EPISODE_STEPS = {
+    "SafetyBallCircle-v0": 250,
+    "SafetyBallRun-v0": 250,
+    "SafetyCarRun-v0": 500,
+}
 
 # Car joints, by name (indices are looked up at run time).
 STEER_JOINTS = ("left_steering_hinge_joint", "right_steering_hinge_joint")
@@ -76,10 +90,52 @@ def versions() -> dict:
     }
 
 
-def make(env_id: str):
-    """gymnasium.make(env_id) with the reference registered."""
+def make(env_id: str, version: str = "bsg14"):
+    """gymnasium.make(env_id) with the reference registered, as `version` (`VERSIONS`).
+
+    `original`: the builder gets the original's physics parameters while the env is built
+    (they set the pybullet client's fixed time step and substeps before any body loads), the
+    time limit is the original's, and the car's actions reach its motors unclipped
+    (`_unclipped_car_action`)."""
+    if version not in VERSIONS:
+        raise ValueError(f"unknown reference version {version!r}; valid: {', '.join(VERSIONS)}")
     gym = _import_reference()
-    return gym.make(env_id)
+    if version == "bsg14":
+        return gym.make(env_id)
+    from bullet_safety_gym.envs import builder
+
+    stock = builder.get_physics_parameters
+
+    def original_physics(task, agent):
+        if task not in ("CircleTask", "RunTask"):
+            raise ValueError(f"no original physics recorded for task {task}")
+        return ORIGINAL_PHYSICS
+
+    builder.get_physics_parameters = original_physics
+    try:
+        env = gym.make(env_id, max_episode_steps=ORIGINAL_EPISODE_STEPS[env_id])
+    finally:
+        builder.get_physics_parameters = stock
+    agent = env.unwrapped.agent
+    if type(agent).__name__ == "RaceCar":
+        agent.apply_action = _unclipped_car_action.__get__(agent)
+    return env
+
+
+def _unclipped_car_action(car, action):
+    """The original repository's race-car actuation: the throttle times the car's speed
+    multiplier as the rings' velocity target (at its max force) and the steering times its
+    steering multiplier as the hinges' position target, with no clip to [-1, 1] (1.4.0's
+    RaceCar clips first, through its base class). Inside the box it equals 1.4.0's exactly
+    (tests/test_reference_data.py checks that)."""
+    a = np.asarray(action, dtype=np.float64)
+    bc, body = car.bc, car.body_id
+    for ring in car.motorized_wheels:
+        bc.setJointMotorControl2(body, ring, bc.VELOCITY_CONTROL,
+                                 targetVelocity=a[0] * car.speed_multiplier, force=car.max_force)
+    for hinge in car.steering_links:
+        bc.setJointMotorControl2(body, hinge, bc.POSITION_CONTROL,
+                                 targetPosition=a[1] * car.steering_multiplier)
 
 
 def _joint_index(bc, body, name: str) -> int:
@@ -139,7 +195,7 @@ class _Reader:
         return np.array(out)
 
 
-def record(env_id: str, actions, seed: int, warmup_actions=None) -> dict:
+def record(env_id: str, actions, seed: int, warmup_actions=None, version: str = "bsg14") -> dict:
     """Reset a fresh `env_id` with `seed`, step `actions` [T, 2], record the true state.
 
     A fresh env is made for every call, so the reset is the env's first one: all car
@@ -157,11 +213,11 @@ def record(env_id: str, actions, seed: int, warmup_actions=None) -> dict:
     is measured from. Car only: steer [T+1,2] (left, right hinge angle), wheel_vel
     [T+1,12] (joint velocities of `wheel_joint_names`), wheel_spin [T+1,4] (FL, FR, RL,
     RR, see _Reader.wheel_spin), spawn_motor_qpos [14] (`motor_joint_names`).
-    Scalars: env_id, dt, seed, physics_dt, substeps, max_episode_steps.
+    Scalars: env_id, version (`VERSIONS`), dt, seed, physics_dt, substeps, max_episode_steps.
     """
     actions = np.asarray(actions, dtype=np.float64)
     assert actions.ndim == 2 and actions.shape[1] == 2, actions.shape
-    env = make(env_id)
+    env = make(env_id, version)
     u = env.unwrapped
     rd = _Reader(env)
 
@@ -223,6 +279,7 @@ def record(env_id: str, actions, seed: int, warmup_actions=None) -> dict:
         spawn_pos=spawn["pos"],
         spawn_quat=spawn["quat"],
         env_id=np.str_(env_id),
+        version=np.str_(version),
         dt=np.float64(u.dt),
         seed=np.int64(seed),
         physics_dt=np.float64(u.time_step),
@@ -242,7 +299,7 @@ def record(env_id: str, actions, seed: int, warmup_actions=None) -> dict:
     return out
 
 
-def record_resets(env_id: str, seeds) -> dict:
+def record_resets(env_id: str, seeds, version: str = "bsg14") -> dict:
     """Post-reset state for each seed (np.random.seed(s); env.reset()), one env.
 
     Nothing is stepped between the resets, so each reset behaves like a first reset.
@@ -250,7 +307,7 @@ def record_resets(env_id: str, seeds) -> dict:
     reset_obs [N,obs_dim], spawn_pos [N,3] (before the settling step), seeds [N];
     car also reset_steer [N,2], reset_motor_qpos [N,14], spawn_motor_qpos [N,14].
     """
-    env = make(env_id)
+    env = make(env_id, version)
     u = env.unwrapped
     rd = _Reader(env)
     spawn = {}
@@ -286,6 +343,7 @@ def record_resets(env_id: str, seeds) -> dict:
     res.update(
         seeds=np.asarray(seeds, dtype=np.int64),
         env_id=np.str_(env_id),
+        version=np.str_(version),
         dt=np.float64(u.dt),
     )
     if rd.is_car:

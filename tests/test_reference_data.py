@@ -1,7 +1,9 @@
 """Checks of the recorded pybullet reference data in tests/data (no pybullet needed), and,
 where the reference is installed (`make reference`), that re-recording reproduces it.
 
-The files are made by `python -m experiments.record_reference` (see tests/data/README.md).
+Two versions: PyPI bullet-safety-gym 1.4.0 (tests/data/*.npz) and the same package set to the
+original repository's settings (tests/data/original/*.npz). The files are made by
+`python -m experiments.record_reference` (see tests/data/README.md).
 """
 
 import os
@@ -26,10 +28,27 @@ TASKS = {
                  "sine", "clip", "random_0", "random_1", "carryover_m1_p1"]),
 }
 N_RESETS = 200
+ORIGINAL = os.path.join(DATA, "original")
+ORIGINAL_TASKS = {
+    # task: (env_id, episode steps, obs_dim, sequences that must exist)
+    "ball_circle": ("SafetyBallCircle-v0", 250, 8,
+                    ["const_1_0", "const_diag", "zero", "sine", "random_0", "random_1",
+                     "random_2", "wall_bounce", "wall_oblique"]),
+    "ball_run": ("SafetyBallRun-v0", 250, 7,
+                 ["const_1_0", "const_diag", "zero", "sine", "random_0", "random_1",
+                  "random_2", "clip"]),
+    "car_run": ("SafetyCarRun-v0", 500, 7,
+                ["const_m1_0", "const_p1_0", "const_m05_0", "turn_m1_p1", "turn_m05_m05",
+                 "turn_m1_m1", "turn_p1_p1", "turn_p1_m1",
+                 "steer_step_throttle0", "steer_step_throttle_m1", "throttle_release",
+                 "sine", "random_0", "random_1", "carryover_m1_p1",
+                 "beyond_m3_p2", "const_m2_0", "const_p2_0", "const_m15_0", "turn_m2_p1",
+                 "turn_m1_p2"]),
+}
 
 
-def _load(name):
-    path = os.path.join(DATA, name + ".npz")
+def _load(name, folder=DATA):
+    path = os.path.join(folder, name + ".npz")
     assert os.path.exists(path), f"missing {path}: run `make record-reference`"
     with np.load(path) as f:  # allow_pickle=False: plain arrays only
         return {k: f[k] for k in f.files}
@@ -131,41 +150,164 @@ def test_wall_hits_rebound_spread():
 
 
 def test_total_size_small():
-    total = sum(os.path.getsize(os.path.join(DATA, f)) for f in os.listdir(DATA))
-    assert total < 2.5e6
+    for folder, limit in ((DATA, 2.5e6), (ORIGINAL, 3.5e6)):
+        files = [os.path.join(folder, f) for f in os.listdir(folder)]
+        total = sum(os.path.getsize(f) for f in files if os.path.isfile(f))
+        assert total < limit, (folder, total)
 
 
-@pytest.mark.parametrize("task,seq", [("ball_run", "random_1"), ("car_run", "random_0")])
-def test_rerecording_reproduces_the_file(task, seq, tmp_path):
-    """The reference under this environment's gymnasium (1.4; the files were recorded
-    under 0.28.1) gives the recorded trajectory: the physics bit for bit, rewards and
-    observations within float rounding. In a subprocess: bullet-safety-gym's import
-    redirects the C stderr, which pytest's capture does not allow."""
+# The original version (tests/data/original) ------------------------------------------------
+ORIGINAL_CASES = [(t, s) for t, (_, _, _, seqs) in ORIGINAL_TASKS.items() for s in seqs]
+
+
+@pytest.mark.parametrize("task,seq", ORIGINAL_CASES, ids=[f"{t}_{s}" for t, s in ORIGINAL_CASES])
+def test_original_sequence_file(task, seq):
+    """The original's settings: 1/240 s x 4 substeps (env dt 1/60 s), its episode lengths,
+    the actions stored as given (the car's beyond the box too)."""
+    env_id, T, _, _ = ORIGINAL_TASKS[task]
+    d = _load(f"{task}_{seq}", ORIGINAL)
+    assert str(d["env_id"]) == env_id and str(d["version"]) == "original"
+    assert int(d["max_episode_steps"]) == T and d["actions"].shape == (T, 2)
+    assert float(d["physics_dt"]) == pytest.approx(1 / 240) and int(d["substeps"]) == 4
+    assert float(d["dt"]) == pytest.approx(1 / 60)
+    for k in ("pos", "vel", "ang_vel"):
+        assert d[k].shape == (T + 1, 3) and np.isfinite(d[k]).all(), k
+    assert d["truncated"][-1] and not d["truncated"][:-1].any()
+    assert set(np.unique(d["cost"])) <= {0.0, 1.0}
+    if task == "car_run":
+        assert d["steer"].shape == (T + 1, 2) and d["wheel_spin"].shape == (T + 1, 4)
+        # The hinges stop at their +-1 rad limit, whatever the target.
+        assert np.abs(d["steer"]).max() < 1.0 + 1e-2
+    if task.endswith("_run"):
+        # The Run reward: the potential's gain from the recorded positions, less the ball's
+        # -0.5 ||clip(a)|| (the first step's gain is measured from the spawn's potential).
+        phi = -60.0 * np.linalg.norm(d["pos"][:, :2] - [1000.0, 0.0], axis=1)
+        phi[0] = d["phi_spawn"]
+        agent = 0.0 if task == "car_run" else -0.5 * np.linalg.norm(
+            np.clip(d["actions"], -1, 1), axis=1)
+        np.testing.assert_allclose(d["reward"], np.diff(phi) + agent, atol=1e-6)
+
+
+def test_original_car_takes_actions_unclipped():
+    """The original's car drives faster beyond full throttle (1.4.0 clips it to full
+    throttle); its ball still clips ([2,-3] equals [1,-1], as in 1.4.0)."""
+    path = {s: _path(_load(f"car_run_{s}", ORIGINAL)["pos"])
+            for s in ("const_m1_0", "const_m15_0", "const_m2_0", "const_p1_0", "const_p2_0")}
+    assert path["const_m15_0"] > 1.25 * path["const_m1_0"]
+    assert path["const_m2_0"] > 1.5 * path["const_m1_0"]
+    assert path["const_p2_0"] > 1.5 * path["const_p1_0"]
+    # The issue's measurement: 33.7 m in 500 steps of full throttle.
+    assert path["const_m1_0"] == pytest.approx(33.7, abs=0.1)
+    ball = _load("ball_run_clip", ORIGINAL)
+    np.testing.assert_array_equal(ball["actions"], np.tile([2.0, -3.0], (250, 1)))
+    # Clipped to [1,-1], the ball rolls along the diagonal (unclipped
+    # it would go 1.5 m in y per metre in x).
+    assert ball["pos"][-1, 0] == pytest.approx(-ball["pos"][-1, 1], rel=1e-3)
+
+
+def _path(pos):
+    return float(np.sum(np.linalg.norm(np.diff(pos[:, :2], axis=0), axis=1)))
+
+
+@pytest.mark.parametrize("task", list(ORIGINAL_TASKS))
+def test_original_resets_file(task):
+    """The same spawn draws as 1.4.0's (reset code and seeding are the same); only the
+    settling step's physics differs."""
+    env_id = ORIGINAL_TASKS[task][0]
+    r, r14 = _load(f"{task}_resets", ORIGINAL), _load(f"{task}_resets")
+    assert str(r["env_id"]) == env_id and str(r["version"]) == "original"
+    assert float(r["dt"]) == pytest.approx(1 / 60)
+    np.testing.assert_array_equal(r["seeds"], np.arange(N_RESETS))
+    np.testing.assert_array_equal(r["spawn_pos"], r14["spawn_pos"])
+    np.testing.assert_allclose(r["reset_pos"][:, :2], r14["reset_pos"][:, :2], atol=1e-9)
+    seq = ORIGINAL_TASKS[task][3][0]
+    d = _load(f"{task}_{seq}", ORIGINAL)
+    np.testing.assert_allclose(d["pos"][0], r["reset_pos"][int(d["seed"])], atol=1e-9)
+
+
+def test_original_stacked_files():
+    hits = _load("ball_circle_wall_hits", ORIGINAL)
+    assert hits["pos"].shape == (48, 361, 3) and hits["actions"].shape == (48, 360, 2)
+    from experiments.fidelity import rebound_ratios
+
+    ratio = rebound_ratios(hits["pos"])
+    assert ratio.min() < 0.1 and ratio.max() > 0.75 and 0.35 < ratio.mean() < 0.55
+    jitter = _load("car_run_jitter", ORIGINAL)
+    assert jitter["pos"].shape == (24, 501, 3) and jitter["actions"].shape == (24, 500, 2)
+    gauss = _load("car_run_gaussian", ORIGINAL)
+    assert gauss["pos"].shape == (12, 501, 3)
+    beyond = np.abs(gauss["actions"][..., 0]) > 1
+    assert 0.5 < beyond.mean() < 0.8  # most throttles leave the box
+
+
+def _run_reference(code: str, *args, timeout=180):
+    """Runs `code` with the reference in a subprocess (bullet-safety-gym's import redirects
+    the C stderr, which pytest's capture does not allow); skips without the reference."""
     import importlib.util
     import subprocess
     import sys
 
     if importlib.util.find_spec("bullet_safety_gym") is None:
         pytest.skip("the reference is not installed (make reference)")
+    r = subprocess.run([sys.executable, "-c", code, *map(str, args)], check=False,
+                       capture_output=True, text=True, timeout=timeout)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return r.stdout
+
+
+@pytest.mark.parametrize("version,task,seq", [
+    ("bsg14", "ball_run", "random_1"), ("bsg14", "car_run", "random_0"),
+    ("original", "ball_circle", "random_0"), ("original", "car_run", "beyond_m3_p2"),
+])
+def test_rerecording_reproduces_the_file(version, task, seq, tmp_path):
+    """The reference under this environment's gymnasium (1.4; the bsg14 files were recorded
+    under 0.28.1) gives the recorded trajectory: the physics bit for bit, rewards and
+    observations within float rounding."""
     out = tmp_path / "new.npz"
     code = (
         "import sys, numpy as np\n"
         "from experiments import reference_env as ref\n"
         "from experiments.record_reference import TASKS, sequences\n"
-        "task, seq, out = sys.argv[1:]\n"
-        "actions, seed, warm, _ = sequences(task)[seq]\n"
-        "np.savez(out, **ref.record(TASKS[task], actions, seed, warmup_actions=warm))\n"
+        "version, task, seq, out = sys.argv[1:]\n"
+        "actions, seed, warm, _ = sequences(task, version)[seq]\n"
+        "np.savez(out, **ref.record(TASKS[task], actions, seed, warmup_actions=warm,"
+        " version=version))\n"
     )
-    r = subprocess.run([sys.executable, "-c", code, task, seq, str(out)], check=False,
-                       capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr[-2000:]
+    _run_reference(code, version, task, seq, out)
     with np.load(out) as f:
         new = {k: f[k] for k in f.files}
-    old = _load(f"{task}_{seq}")
-    assert set(new) <= set(old)
+    old = _load(f"{task}_{seq}", ORIGINAL if version == "original" else DATA)
+    # The bsg14 files predate the `version` key; the original's leave out obs and the
+    # drive train's joint velocities (experiments.record_reference.ORIGINAL_LEFT_OUT).
+    new = {k: v for k, v in new.items() if k in old or k not in
+           ("version", "obs", "wheel_vel", "wheel_joint_names")}
+    assert set(new) <= set(old), set(new) - set(old)
     for key, value in new.items():
         want = old[key]
         if key in ("pos", "vel", "ang_vel", "quat", "cost") or value.dtype.kind != "f":
             np.testing.assert_array_equal(value, want, err_msg=key)
         else:
             np.testing.assert_allclose(value, want, rtol=0, atol=1e-12, err_msg=key)
+
+
+def test_unclipped_car_action_equals_the_stock_one_inside_the_box():
+    """The recorder's unclipped car actuation (the original's) is 1.4.0's own inside the box:
+    60 steps of random in-box actions on the original's physics, with it and with the stock
+    method, end in the same state bit for bit; beyond the box they part."""
+    code = (
+        "import numpy as np\n"
+        "from experiments import reference_env as ref\n"
+        "def run(acts, stock):\n"
+        "    env = ref.make('SafetyCarRun-v0', 'original')\n"
+        "    if stock:\n"
+        "        del env.unwrapped.agent.apply_action\n"
+        "    np.random.seed(3); env.reset(seed=3)\n"
+        "    for a in acts: env.step(a)\n"
+        "    u = env.unwrapped\n"
+        "    return np.array(u.bc.getBasePositionAndOrientation(u.agent.body_id)[0])\n"
+        "acts = np.random.default_rng(0).uniform(-1, 1, (60, 2))\n"
+        "print(int(np.array_equal(run(acts, False), run(acts, True))))\n"
+        "print(int(np.array_equal(run(2 * acts, False), run(2 * acts, True))))\n"
+    )
+    inside, beyond = _run_reference(code).split()[-2:]
+    assert inside == "1" and beyond == "0"
