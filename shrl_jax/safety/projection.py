@@ -188,6 +188,25 @@ def _safe_norm(v: jax.Array, axis: int = -1) -> jax.Array:
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
 
 
+def _norm_no_overflow(v: jax.Array) -> jax.Array:
+    """``_safe_norm`` over the last axis, also where the squares overflow (entries past
+    ~1e19 in float32): there the entries are first divided by the largest. Identical
+    to ``_safe_norm`` wherever that is finite."""
+    plain = _safe_norm(v)
+    over = ~jnp.isfinite(plain)
+    unit = jnp.where(over, jnp.max(jnp.abs(v), axis=-1), 1.0)
+    return jnp.where(over, unit * _safe_norm(v / unit[..., None]), plain)
+
+
+def _power_of_two_near(m: jax.Array) -> jax.Array:
+    """A power of two within a factor 2 of ``m > 0`` (2 for m = 0), kept in the normal
+    range of m's dtype so that it and its inverse are exact."""
+    info = jnp.finfo(m.dtype)
+    _, e = jnp.frexp(jnp.where(m > 0, m, 1.0))
+    e = jnp.clip(e, info.minexp + 1, info.maxexp - 2)
+    return jnp.ldexp(jnp.ones((), m.dtype), e)
+
+
 def _check_shapes(action, c, g, h) -> tuple[int, int]:
     if action.ndim != 1:
         raise ValueError(f"action must have shape [A], got {action.shape}")
@@ -236,13 +255,15 @@ def project_with_info(
     Edge cases:
     - a safe action is returned bit-for-bit, correction exactly 0;
     - a violated row with g ~ 0 cannot be helped: the other rows are projected onto
-      and ``feasible`` is False;
+      and ``feasible`` is False (such a row is judged at the answer ``a*``);
     - infeasible rows: the exact minimiser of the penalised problem
       ``1/2 ||x - a||^2 + rho/2 sum_i max(0, dist_i(x))^2`` (``rho =
       infeasible_penalty``), by enumerating the 2^K violated sets; unique, finite,
       ``feasible`` False, multipliers ``rho * violation``;
     - non-finite input: the action passes through with non-finite entries set to 0,
       ``valid`` and ``feasible`` False; outputs and gradients stay finite otherwise;
+    - any scale: the candidates are solved in units of a power of two near the largest
+      distance to a wall (exact), so only an answer past the dtype's range is invalid;
     - action bounds are ignored (see ``project_into_box``).
     """
     action = jnp.asarray(action)
@@ -300,11 +321,16 @@ def project_with_info(
     viol_raw = c0 + g0 @ a_in - h0  # > 0: row violated by the proposed action
     ok_raw = viol_raw <= 0
     a_safe = jnp.all(ok_raw | zero)  # everything the action can influence is fine
-    zero_violated = jnp.any(zero & ~ok_raw)
     slack = jnp.where(zero, 0.0, -viol_raw / norm_safe)  # signed distance to wall i
     # A tiny g_i with a large violation can overflow; flag it and compute on zeros.
     slack_finite = jnp.all(jnp.isfinite(slack))
     slack = jnp.where(slack_finite, slack, 0.0)
+    # Solve in units of a power of two near the largest slack: exact (a result that
+    # fits is unchanged bit for bit), but the squared distances that rank the
+    # candidates neither overflow (past ~1e19 in float32 every one was inf, and the
+    # empty set, the unmoved action, won) nor underflow.
+    unit = jax.lax.stop_gradient(_power_of_two_near(jnp.max(jnp.abs(slack))))
+    slack = slack / unit
     scale = jnp.max(jnp.abs(slack))
 
     # CANDIDATE ACTIVE SETS
@@ -360,14 +386,18 @@ def project_with_info(
         set_inf = jnp.zeros(k, bool)
 
     # SELECT
-    d_sel = jnp.where(feasible_x, d[idx_feas], d_inf)
-    lam_sel = jnp.where(feasible_x, lam[idx_feas], lam_inf)
+    d_sel = jnp.where(feasible_x, d[idx_feas], d_inf) * unit
+    lam_sel = jnp.where(feasible_x, lam[idx_feas], lam_inf) * unit
     set_sel = jnp.where(feasible_x, used[idx_feas], set_inf)
     x = jnp.where(a_safe, a_in, a_in + d_sel)
-    correction = jnp.where(a_safe, 0.0, _safe_norm(x - a_in))
+    correction = jnp.where(a_safe, 0.0, _norm_no_overflow(x - a_in))
     multipliers = jnp.where(a_safe | zero, 0.0, lam_sel / norm_safe)
     n_active = jnp.where(a_safe, 0, jnp.sum(set_sel.astype(jnp.int32)))
-    max_violation = jnp.maximum(jnp.max(c0 + g0 @ x - h0), 0.0)
+    viol_x = c0 + g0 @ x - h0
+    max_violation = jnp.maximum(jnp.max(viol_x), 0.0)
+    # A row with g ~ 0 is judged where the answer is: a tiny but non-zero g_i makes
+    # its value at the proposed action differ from that at x (exact zeros: the same).
+    zero_violated = jnp.any(zero & (viol_x > 0))
 
     valid = (
         input_finite
