@@ -29,8 +29,10 @@ CONSTRAINED = ("trpo_lag", "ppo_lag", "cpo")
 """The algorithms with a `cost_limit`, which `preset=` sets (COST_LIMITS)."""
 
 # HIRO: the goal range follows the agent's reach per window of c = 10 steps (shrl_jax.algos.hiro);
-# ball_run reaches a return of ~1,000 in 15-20k steps, 150k is the measured run; the car
-# runs the paper's length (~2,000 episodes of 500 steps).
+# the ranges below are per window of the original preset (10 steps of 1/60 s) and
+# `run_defaults` scales them to the preset's window (`goal_range_scale`). ball_run reaches
+# a return of ~1,000 in 15-20k steps, 150k is the measured run; the car runs the paper's
+# length (~2,000 episodes of 500 steps).
 _HIRO_BALL = {"steps": 150_000, "num_envs": 1, "hiro.goal_range": 0.3}
 # Ball Run: goals as radius (up to 6 m) and angle, the high level's exploration noise
 # 0.1 of its half-range (HIRO's meta noise over its goal range); README, "HIRO's
@@ -55,11 +57,37 @@ RUN_DEFAULTS: dict[str, dict[str | None, dict]] = {
 """algorithm -> env (None: any other) -> dotted RunConfig keys."""
 
 
+def goal_range_scale(env_name: str, preset: str) -> float:
+    """How much farther the agent travels in one HIRO window on `preset` than on the
+    original preset: the ratio of their env steps' durations (a window is c steps, the
+    physics per second is the same on every preset, so at a given speed the distance per
+    window scales with dt). HIRO's goal ranges in RUN_DEFAULTS are stated for the original
+    preset's window and multiplied by this: 1.0 on the original preset, 6.0 on bsg14's
+    Ball Circle (windows of 1.0 s against 1/6 s), 2.0 on its Ball Run and Car Run. 1.0 for
+    an env without presets (the probes). Measured (experiments/results/hiro_goal_scale/,
+    reach.py): at top speed the ball covers 2.01 m per original window and 12.09 m per
+    bsg14 Circle window, the car 0.57 m and 1.15 m per Run window, so every range keeps
+    its ratio to the top reach (Circle 1.49x, Ball Run 2.98x, Car Run 1.74x). A given
+    `hiro.goal_range=` wins (it is the user's, in metres / 10 for its own window), and a
+    changed `hiro.c` is not scaled for."""
+    from envs_mjx.env import PRESETS  # the presets' timings: one table, the env's
+
+    if env_name not in PRESETS["original"] or preset not in PRESETS:
+        return 1.0
+    # rounded, as is the scaled range (0.3 * 6.0 = 1.7999999999999998): float noise
+    return round(PRESETS[preset][env_name].dt / PRESETS["original"][env_name].dt, 9)
+
+
 def run_defaults(algo: str, env_name: str, preset: str = "original") -> dict:
     """The dotted keys that `algo=` (a registered base algorithm) sets for `env=` and
-    `preset=`."""
+    `preset=`: HIRO's goal range scaled to the preset's window (`goal_range_scale`), a
+    constrained algorithm's cost limit per preset (COST_LIMITS)."""
     table = RUN_DEFAULTS.get(algo, {None: {}})  # none yet: the config's own defaults
     keys = dict(table.get(env_name, table[None]))
     if algo in CONSTRAINED:
         keys[f"{algo}.cost_limit"] = COST_LIMITS.get(preset, COST_LIMITS["original"])
+    if "hiro.goal_range" in keys:
+        scale = goal_range_scale(env_name, preset)
+        if scale != 1.0:  # the original preset's ranges stay exactly as stated
+            keys["hiro.goal_range"] = round(keys["hiro.goal_range"] * scale, 9)
     return keys
