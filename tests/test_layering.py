@@ -10,7 +10,8 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("envs_mjx", "shrl_jax", "experiments")
 # Layers of shrl_jax, lowest first: a module may import only from lower layers.
 SHRL_LAYERS = (
-    ("algos", "configs", "params", "replay", "watchdog"),  # utilities; run defaults
+    ("algos", "configs", "params", "replay", "watchdog",  # utilities; run defaults
+     "preemption", "run_lock", "checkpoint_sums"),  # a run's signals, lock, checksums
     ("safety.projection", "loop", "probe_envs"),  # the QP; the trainer loop; test envs
     ("safety.cost_model",),
     ("safety.cost_data", "safety.cost_cache"),
