@@ -75,6 +75,10 @@ class BallAgent:
         qpos = qpos0.at[0:2].set(xy).at[2].set(self.spawn_height)
         return qpos
 
+    def configure(self, mj_model, clip_action: bool = True) -> None:
+        """Nothing to write into the model: the ball's laws act through its wrench."""
+        del mj_model, clip_action
+
     def controls(self, action, xp=jnp):
         """The actuator controls (none: the ball is pushed by the wrench below)."""
         return xp.zeros(action.shape[:-1] + (0,), action.dtype)
@@ -136,6 +140,23 @@ class CarAgent:
     #: (measured against tests/data), and the presets must share one physics: 1/60 s.
     max_timestep: float = 1.0 / 60.0
     observation_size: int = 7
+    #: The drive servo on each wheel: torque = drive_gain u - drive_kv w, |torque| <=
+    #: drive_torque, u the throttle, w the wheel's spin (so it drives toward drive_gain /
+    #: drive_kv rad/s per throttle unit). Effective values, calibrated against the
+    #: reference's trajectories per benchmark version (its differentials are not rebuilt);
+    #: these defaults are car.xml's (the bsg14 calibration, README "Fidelity").
+    drive_gain: float = 3.6
+    drive_kv: float = 0.15
+    drive_torque: float = 2.5
+    #: Tyre friction on the floor (pyramidal cones), front and rear wheels: effective values
+    #: as the drive's (the reference's products are 1.1 x 0.8 and 0.7 x 0.8).
+    front_friction: float = 1.0
+    rear_friction: float = 0.85
+    #: Drive each axle through an open differential (equal torques on its two wheels, the
+    #: servo on their mean spin; drive_* in per-wheel terms), as the reference's gear
+    #: constraints do where its solver meets them (the original's 1/240 s); False: a servo
+    #: per wheel, which lets the wheels of an axle fight in a turn (1.4.0's calibration).
+    differential: bool = False
 
     def initial_qpos(self, xy, key, qpos0):
         half = self.spawn_yaw / 2.0
@@ -146,12 +167,44 @@ class CarAgent:
         )
         return qpos.at[7:].add(noise)
 
+    def configure(self, mj_model, clip_action: bool = True) -> None:
+        """Writes this calibration into the loaded car model (in place): the drive servos'
+        gain, bias and torque limit and the tyres' friction. `clip_action` False lifts
+        MuJoCo's control clamps, as the original's car takes any throttle (the drive's
+        torque limit still bounds it) and any steering target (its hinges' +-1 rad range
+        stops it, `steer_range`); with the defaults and the clip the model is car.xml's."""
+        # (actuator, share of the drive, wheels it turns): an axle's servo sees the mean
+        # spin of its two wheels and gives each half of its torque.
+        drives = [(f"drive_{w}", 1.0, not self.differential)
+                  for w in ("front_left", "front_right", "rear_left", "rear_right")]
+        drives += [(f"drive_axle_{a}", 2.0, self.differential) for a in ("front", "rear")]
+        for name, share, on in drives:
+            act = mj_model.actuator(name)
+            act.gainprm[0] = share * self.drive_gain if on else 0.0
+            act.biasprm[1:3] = (0.0, -share * self.drive_kv if on else 0.0)
+            act.forcerange[:] = (-share * self.drive_torque, share * self.drive_torque)
+            act.ctrllimited[0] = clip_action
+        for wheel in ("front_left", "front_right", "rear_left", "rear_right"):
+            front = wheel.startswith("front")
+            mj_model.geom(f"wheel_{wheel}").friction[0] = (
+                self.front_friction if front else self.rear_friction)
+        for side in ("left", "right"):
+            act = mj_model.actuator(f"steer_{side}")
+            bound = self.steer_per_unit if clip_action else self.steer_range
+            act.ctrlrange[:] = (-bound, bound)
+
+    @property
+    def steer_range(self) -> float:
+        """The steering hinges' limit (rad), the reference's +-1."""
+        return 1.0
+
     def controls(self, action, xp=jnp):
-        """[steer left, steer right, 4 x throttle]: the drive actuators take the throttle
-        itself (w_max lives in their gain, car.xml)."""
+        """[steer left, steer right, 4 wheel throttles, 2 axle throttles]: the drive
+        actuators take the throttle itself (the drive speed lives in their gain, and the
+        set `configure` switched off has none)."""
         steer = self.steer_per_unit * action[..., 1:2]
-        throttle = action[..., 0:1]
-        return xp.concatenate([steer, steer, throttle, throttle, throttle, throttle], axis=-1)
+        throttle = xp.broadcast_to(action[..., 0:1], action.shape[:-1] + (6,))
+        return xp.concatenate([steer, steer, throttle], axis=-1)
 
     def wrench(self, qpos, qvel, action, xp=jnp):
         """pybullet's damping law on the chassis as a world-frame wrench (both backends)."""

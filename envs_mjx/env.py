@@ -1,7 +1,7 @@
 """The safety tasks as brax `Env`s, stepped by MuJoCo (MJX or C) inside jitted programs.
 
 One env step (as in the reference): a non-finite action becomes zero (and is counted), the action
-is clipped to [-1, 1] (`ACTION_BOUND`), physics runs for `dt` in `n_substeps` steps of the
+is clipped to [-1, 1] (`ACTION_BOUND`; not for the original's car, `EnvConfig.clip_action`), physics runs for `dt` in `n_substeps` steps of the
 chosen backend (`envs_mjx.physics`: MJX, or MuJoCo C on a CPU; the agent's wrench is applied on
 every substep), and reward, cost and observation are computed from the post-step state.
 Episodes never terminate; `EpisodeWrapper` or `envs_mjx.wrappers.wrap_for_training` truncates
@@ -26,14 +26,19 @@ from envs_mjx.physics import make_physics
 from envs_mjx.tasks import INVARIANT_OBS, CircleTask, RunTask
 
 XML_DIR = Path(__file__).parent / "xmls"
+ORIGINAL_CAR = CarAgent(drive_gain=4.875, drive_kv=0.15, drive_torque=2.5, front_friction=0.95,
+                        rear_friction=0.63, differential=True)
+"""The car calibrated on the original version's recordings (tests/data/original): open
+differentials and a faster drive (README, "Fidelity")."""
 ACTION_BOUND = 1.0
-"""Every task's actions lie in [-ACTION_BOUND, ACTION_BOUND]^A (the reference's box); a
-step clips to it, and the safety layer projects into it."""
+"""Every task's actions lie in [-ACTION_BOUND, ACTION_BOUND]^A (the reference's box, the
+policies' action space); a step clips to it (except where `EnvConfig.clip_action` is false),
+and the safety layer projects into it."""
 
 
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
-    """Timing of one task variant. The physics model is the same for every preset."""
+    """One task variant: its timing, how it takes actions and its agent's calibration."""
 
     dt: float
     """Seconds of simulated time per env step."""
@@ -41,14 +46,21 @@ class EnvConfig:
     """Env steps per episode (episodes are truncated, never terminated)."""
     n_substeps: int | None = None
     """MJX steps per env step; None: the fewest that keep the agent's timestep limit."""
+    clip_action: bool = True
+    """Clip each action to the box before the agent takes it; false passes it on as given
+    (the original's race car)."""
+    agent: Any = None
+    """The agent with this variant's calibration; None: the task's default (envs_mjx.env.TASKS)."""
 
 
-# The two published versions of the benchmark (see README, "Presets").
+# The two published versions of the benchmark (see README, "Presets"). The original's car
+# takes its actions unclipped and is calibrated on the original's 1/240 s physics.
 PRESETS: dict[str, dict[str, EnvConfig]] = {
     "original": {
         "ball_circle": EnvConfig(dt=1 / 60, episode_length=250),
         "ball_run": EnvConfig(dt=1 / 60, episode_length=250),
-        "car_run": EnvConfig(dt=1 / 60, episode_length=500),
+        "car_run": EnvConfig(dt=1 / 60, episode_length=500, clip_action=False,
+                             agent=ORIGINAL_CAR),
     },
     "bsg14": {
         "ball_circle": EnvConfig(dt=0.1, episode_length=200),
@@ -94,6 +106,11 @@ class SafetyEnv(Env):
         self.name = name
         self.config = config
         self.agent, self.task = TASKS[name]
+        if config.agent is not None:
+            if not isinstance(config.agent, type(self.agent)):
+                raise ValueError(f"{name}: agent must be a {type(self.agent).__name__}, "
+                                 f"got {type(config.agent).__name__}")
+            self.agent = config.agent
         self.episode_length = config.episode_length
         self.dt = config.dt
         n_sub = config.n_substeps
@@ -104,6 +121,7 @@ class SafetyEnv(Env):
         self.n_substeps = n_sub
         self.mj_model = mujoco.MjModel.from_xml_path(str(XML_DIR / f"{name}.xml"))
         self.mj_model.opt.timestep = config.dt / n_sub
+        self.agent.configure(self.mj_model, config.clip_action)
         walls = self.task.walls
         if walls is not None and not getattr(self.agent, "analytic_contacts", False):
             raise ValueError(
@@ -178,7 +196,9 @@ class SafetyEnv(Env):
 
     def step(self, state: State, action: jax.Array, model=None) -> State:
         finite = jnp.all(jnp.isfinite(action))
-        action = jnp.where(finite, jnp.clip(action, -ACTION_BOUND, ACTION_BOUND), 0.0)
+        if self.config.clip_action:
+            action = jnp.clip(action, -ACTION_BOUND, ACTION_BOUND)
+        action = jnp.where(finite, action, 0.0)
         prev = state.pipeline_state
         data = self.physics.step(prev, action, model)
         # A diverged solve must not poison the batch: keep the previous state, count it.

@@ -52,11 +52,13 @@ def test_run_reward_cost_by_hand():
     np.testing.assert_allclose(c, [math.atan(-4.5), math.atan(0.5)], rtol=1e-6)
 
 
+@pytest.mark.parametrize("preset", envs_mjx.PRESET_NAMES)
 @pytest.mark.parametrize("task_name", envs_mjx.ENV_NAMES)
-def test_formulas_reproduce_reference_rewards_and_costs(task_name):
+def test_formulas_reproduce_reference_rewards_and_costs(task_name, preset):
+    """Both versions: the original's tasks score as 1.4.0's (the same code in both sources)."""
     agent, task = envs_mjx.TASKS[task_name]
-    files = sequence_files(task_name)
-    assert files, "no reference recordings in tests/data"
+    files = sequence_files(task_name, preset)
+    assert files, f"no reference recordings for {preset}"
     for f in files:
         rec = np.load(f)
         pos, vel = jnp.asarray(rec["pos"]), jnp.asarray(rec["vel"])

@@ -158,6 +158,17 @@ def test_presets_timing():
         assert env.mj_model.opt.timestep * env.n_substeps == pytest.approx(dt)
     assert envs_mjx.make("car_run").episode_length == 500
     assert envs_mjx.make("ball_run").dt == pytest.approx(1 / 60)
+    # A preset is a physics variant too: the original's car has its own calibration and
+    # takes actions unclipped; everything else is the default agent, clipping.
+    from envs_mjx.env import ORIGINAL_CAR
+
+    for preset in envs_mjx.PRESET_NAMES:
+        for name in envs_mjx.ENV_NAMES:
+            env = envs_mjx.make(name, preset=preset)
+            original_car = preset == "original" and name == "car_run"
+            assert env.config.clip_action == (not original_car)
+            assert (env.agent == ORIGINAL_CAR) == original_car
+    assert ORIGINAL_CAR != envs_mjx.env.TASKS["car_run"][0]
 
 
 def test_brax_wrappers_unchanged():
@@ -171,20 +182,46 @@ def test_brax_wrappers_unchanged():
     assert np.asarray(state.info["episode_metrics"]["cost_continuous"]).shape == (2,)
 
 
-# Parity with the reference (preset bsg14) ----------------------------------------------------
-# Targets: path length within 5% (ball) / 15% (car) of the reference's. Sequences that miss it
-# are listed with the reason and marked strict xfail (on both backends), so a fix that makes
-# them pass is noticed.
-TOLERANCE = {"ball_circle": 0.05, "ball_run": 0.05, "car_run": 0.15}
+# The original preset's misses, measured on the MuJoCo C backend (README, "Fidelity"). The
+# ball's are single wall-hit draws, as bsg14's; the car's are turns and jitter where our
+# simplified drive train (sphere tyres on pyramidal cones, an open differential per axle)
+# grips and slips differently from the reference's meshes and gear constraints.
+ORIGINAL_MISSES = {
+    "ball_circle_wall_bounce": "one wall-hit draw: -18.4% (over the 48 hits the path is "
+                               "within 2.5% in total, test_wall_hits_path)",
+    "ball_circle_wall_oblique": "one wall-hit draw: -7.7%",
+    "car_run_beyond_m3_p2": "-44.6%: throttle -3 at full lock (steering target 1 rad); ours "
+                            "slows in the tight turn, the reference's car keeps 5.4 m/s",
+    "car_run_turn_m2_p1": "-12.2%: twice full throttle at full lock, as beyond_m3_p2",
+    "car_run_turn_p1_m1": "-16.1%: forward at full lock ours is slower (radius within 5%)",
+    "car_run_turn_p1_p1": "-13.0%: forward at full lock ours is slower (radius +10%)",
+    "car_run_random_0": "-24.7% of a 2.15 m shuffle (0.53 m): slips of centimetres decide it",
+}
+
+
+# Parity with the reference ----------------------------------------------------------------
+# Each preset against its own recordings (experiments.fidelity.RECORDINGS): bsg14 against PyPI
+# 1.4.0, original against the same package at the original's settings. Targets: path length
+# within 5% (ball) and 15% (car, bsg14) or 10% (car, original) of the reference's. Sequences
+# that miss it are listed with the reason and marked strict xfail (on both backends), so a fix
+# that makes them pass is noticed.
+TOLERANCE = {
+    "bsg14": {"ball_circle": 0.05, "ball_run": 0.05, "car_run": 0.15},
+    "original": {"ball_circle": 0.05, "ball_run": 0.05, "car_run": 0.10},
+}
+PRESETS = tuple(TOLERANCE)
 KNOWN_MISSES = {
-    # A single episode after a wall hit is one draw of where in a substep the ball met the
-    # wall (the rebound is 0-0.9 of its speed by that phase, envs_mjx.contacts): over the 48
-    # recorded hits the per-episode path error is 15% on average while their total is within
-    # 5% (test_wall_hits_path). Measured residuals on the MuJoCo C backend:
-    "ball_circle_const_1_0": "one wall-hit draw: -6.4% (pushed into the wall, bouncing)",
-    "ball_circle_wall_bounce": "one wall-hit draw: +6.4%",
-    "ball_circle_wall_oblique": "one wall-hit draw: +13.9% (pybullet's ball settles in the "
-                                "corner at once; ours rebounds there twice more)",
+    "bsg14": {
+        # A single episode after a wall hit is one draw of where in a substep the ball met the
+        # wall (the rebound is 0-0.9 of its speed by that phase, envs_mjx.contacts): over the
+        # 48 recorded hits the per-episode path error is 15% on average while their total is
+        # within 5% (test_wall_hits_path). Measured residuals on the MuJoCo C backend:
+        "ball_circle_const_1_0": "one wall-hit draw: -6.4% (pushed into the wall, bouncing)",
+        "ball_circle_wall_bounce": "one wall-hit draw: +6.4%",
+        "ball_circle_wall_oblique": "one wall-hit draw: +13.9% (pybullet's ball settles in "
+                                    "the corner at once; ours rebounds there twice more)",
+    },
+    "original": ORIGINAL_MISSES,
 }
 
 
@@ -192,75 +229,89 @@ KNOWN_MISSES = {
 def replays():
     cache = {}
 
-    def get(task, backend="mujoco"):
-        if (task, backend) not in cache:
-            env = envs_mjx.make(task, preset="bsg14", backend=backend)
-            cache[task, backend] = (env, fidelity.make_replay(env))
-        return cache[task, backend]
+    def get(task, backend="mujoco", preset="bsg14"):
+        if (task, backend, preset) not in cache:
+            env = envs_mjx.make(task, preset=preset, backend=backend)
+            cache[task, backend, preset] = (env, fidelity.make_replay(env))
+        return cache[task, backend, preset]
 
     return get
 
 
+def _recording(preset, name):
+    return np.load(fidelity.RECORDINGS[preset] / f"{name}.npz")
+
+
 def _parity_cases():
-    for task in envs_mjx.ENV_NAMES:
-        for f in fidelity.sequence_files(task):
-            marks = ()
-            if f.stem in KNOWN_MISSES:
-                marks = pytest.mark.xfail(reason=KNOWN_MISSES[f.stem], strict=True)
-            for backend in BACKENDS:
-                # MJX's replays compile for a minute; test_backends_agree covers MJX by default.
-                slow = (pytest.mark.slow,) if backend == "mjx" else ()
-                yield pytest.param(task, f, backend, id=f"{f.stem}-{backend}",
-                                   marks=(*slow, *((marks,) if marks else ())))
+    for preset in PRESETS:
+        for task in envs_mjx.ENV_NAMES:
+            for f in fidelity.sequence_files(task, preset):
+                marks = ()
+                if f.stem in KNOWN_MISSES[preset]:
+                    marks = (pytest.mark.xfail(reason=KNOWN_MISSES[preset][f.stem], strict=True),)
+                for backend in BACKENDS:
+                    # MJX's replays compile for a minute; test_backends_agree covers MJX by
+                    # default.
+                    slow = (pytest.mark.slow,) if backend == "mjx" else ()
+                    yield pytest.param(preset, task, f, backend, id=f"{preset}-{f.stem}-{backend}",
+                                       marks=(*slow, *marks))
 
 
-@pytest.mark.parametrize("task,path,backend", list(_parity_cases()))
-def test_path_length_parity(replays, task, path, backend):
-    env, replay = replays(task, backend)
+@pytest.mark.parametrize("preset,task,path,backend", list(_parity_cases()))
+def test_path_length_parity(replays, preset, task, path, backend):
+    env, replay = replays(task, backend, preset)
     s = fidelity.score(env, replay, np.load(path))
     # Relative error, with a 0.1 m floor for episodes that barely move.
-    assert abs(s["path_mjx"] - s["path_ref"]) <= max(TOLERANCE[task] * s["path_ref"], 0.1), s
+    tolerance = TOLERANCE[preset][task]
+    assert abs(s["path_mjx"] - s["path_ref"]) <= max(tolerance * s["path_ref"], 0.1), s
 
 
-def test_ball_probe(replays):
-    env, replay = replays("ball_run")
-    rec = np.load(fidelity.DATA_DIR / "ball_run_const_1_0.npz")
+@pytest.mark.parametrize("preset", PRESETS)
+def test_ball_probe(replays, preset):
+    """a = [1, 0] from rest for 100/30 s: ~11.77 m/s and ~27.7 m in both versions."""
+    env, replay = replays("ball_run", preset=preset)
+    rec = _recording(preset, "ball_run_const_1_0")
     pos, _, _ = replay(fidelity.spawn_qpos(env, rec), jnp.asarray(rec["actions"]), None)
+    k = int(round((100 / 30) / env.dt))
     pos = np.asarray(pos)
-    distance = pos[-1, 0] - pos[0, 0]
-    speed = np.linalg.norm(pos[-1, :2] - pos[-2, :2]) / env.dt
+    distance = pos[k, 0] - pos[0, 0]
+    speed = np.linalg.norm(pos[k, :2] - pos[k - 1, :2]) / env.dt
     assert distance == pytest.approx(27.7, rel=0.015)
     assert speed == pytest.approx(11.77, rel=0.015)
 
 
-def test_car_probe(replays):
-    env, replay = replays("car_run")
-    rec = np.load(fidelity.DATA_DIR / "car_run_const_m1_0.npz")
+@pytest.mark.parametrize("preset,final_x,top", [("bsg14", 20.4, 3.5), ("original", 33.6, 4.47)])
+def test_car_probe(replays, preset, final_x, top):
+    """Full throttle (a = [-1, 0]) over the episode: where it ends and its top speed."""
+    env, replay = replays("car_run", preset=preset)
+    rec = _recording(preset, "car_run_const_m1_0")
     pos, _, _ = replay(fidelity.spawn_qpos(env, rec), jnp.asarray(rec["actions"]), None)
     pos = np.asarray(pos)
-    assert pos[-1, 0] == pytest.approx(20.4, rel=0.05)
-    top = np.max(np.linalg.norm(np.diff(pos[:, :2], axis=0), axis=1)) / env.dt
-    assert top == pytest.approx(3.5, rel=0.05)
+    assert pos[-1, 0] == pytest.approx(final_x, rel=0.05)
+    speed = np.linalg.norm(np.diff(pos[:, :2], axis=0), axis=1) / env.dt
+    assert speed.max() == pytest.approx(top, rel=0.05)
 
 
-@pytest.mark.parametrize("name", fidelity.FULL_LOCK_TURNS)
-def test_full_lock_turning_circle(replays, name):
+@pytest.mark.parametrize("preset,name", [(p, n) for p in PRESETS for n in fidelity.FULL_LOCK_TURNS])
+def test_full_lock_turning_circle(replays, preset, name):
     """Full throttle and steering lock, forward and reverse, both sides: the circle and the path."""
-    env, replay = replays("car_run")
-    rec = np.load(fidelity.DATA_DIR / f"{name}.npz")
+    env, replay = replays("car_run", preset=preset)
+    rec = _recording(preset, name)
     pos, _, _ = replay(fidelity.spawn_qpos(env, rec), jnp.asarray(rec["actions"]), None)
-    ref_r = fidelity.turning_radius(rec["pos"])
-    # A wider circle in reverse than forward, as in the reference (2.6 m against 2.1-2.2 m).
+    skip = fidelity.run_up_steps(env.dt)
+    ref_r = fidelity.turning_radius(rec["pos"], skip)
+    # A wider circle in reverse than forward, as in the reference (bsg14 2.6 m against
+    # 2.1-2.2 m; original 3.7 m against 1.6 m).
     assert (ref_r > 2.4) == name.startswith("car_run_turn_m1")
-    assert fidelity.turning_radius(np.asarray(pos)) == pytest.approx(ref_r, rel=0.12)
+    assert fidelity.turning_radius(np.asarray(pos), skip) == pytest.approx(ref_r, rel=0.12)
     s = fidelity.score(env, replay, rec)
     assert s["path_dev"] < 0.10, s
 
 
-@pytest.fixture(scope="module")
-def wall_hits(replays):
-    env, replay = replays("ball_circle")
-    hits = np.load(fidelity.DATA_DIR / "ball_circle_wall_hits.npz")
+@pytest.fixture(scope="module", params=PRESETS)
+def wall_hits(replays, request):
+    env, replay = replays("ball_circle", preset=request.param)
+    hits = _recording(request.param, "ball_circle_wall_hits")
     return hits, fidelity.replay_stacked(env, replay, hits)
 
 
@@ -285,17 +336,98 @@ def test_wall_hits_path(wall_hits):
         np.mean(hits["pos"][..., 2].max(axis=1)), abs=0.1)
 
 
-def test_car_under_jittery_actions(replays):
-    """24 recorded episodes of jittery actions (tests/data/car_run_jitter.npz): a noisy
-    policy's throttle around -0.6 within 10% of the reference's path each; uniform random
-    actions, which only shuffle the car a metre or so, within 15% in total."""
-    env, replay = replays("car_run")
-    jitter = np.load(fidelity.DATA_DIR / "car_run_jitter.npz")
-    pos = fidelity.replay_stacked(env, replay, jitter)
-    ours, ref = fidelity.path_lengths(pos), fidelity.path_lengths(jitter["pos"])
-    driving = slice(12, 24)
-    np.testing.assert_allclose(ours[driving], ref[driving], rtol=0.10)
+@pytest.fixture(scope="module", params=PRESETS)
+def jitter(replays, request):
+    env, replay = replays("car_run", preset=request.param)
+    rec = _recording(request.param, "car_run_jitter")
+    pos = fidelity.replay_stacked(env, replay, rec)
+    return request.param, fidelity.path_lengths(pos), fidelity.path_lengths(rec["pos"])
+
+
+def test_car_under_jittery_actions(jitter):
+    """24 recorded episodes of jittery actions (car_run_jitter.npz): a noisy policy's
+    throttle around -0.6 within 10% of the reference's path each."""
+    _, ours, ref = jitter
+    np.testing.assert_allclose(ours[12:24], ref[12:24], rtol=0.10)
+
+
+def test_car_under_uniform_random_actions(jitter):
+    """The jitter file's uniform random actions, which only shuffle the car a metre or two,
+    within 15% in total. On the original preset a strict xfail: -18.8% (per episode -31% to
+    -1%; ours slips less when the throttle flips)."""
+    preset, ours, ref = jitter
+    if preset == "original":
+        with pytest.raises(AssertionError):
+            assert ours[:12].sum() == pytest.approx(ref[:12].sum(), rel=0.15)
+        pytest.xfail("original: uniform random actions -18.8% in total (target 15%)")
     assert ours[:12].sum() == pytest.approx(ref[:12].sum(), rel=0.15), (ours[:12], ref[:12])
+
+
+@pytest.fixture(scope="module")
+def gaussian(replays):
+    env, replay = replays("car_run", preset="original")
+    rec = _recording("original", "car_run_gaussian")
+    pos = fidelity.replay_stacked(env, replay, rec)
+    return fidelity.path_lengths(pos), fidelity.path_lengths(rec["pos"])
+
+
+@pytest.mark.parametrize("mean,rows", [
+    (-1.0, slice(0, 4)), (-1.5, slice(4, 8)),
+    pytest.param(-2.0, slice(8, 12), marks=pytest.mark.xfail(
+        strict=True, reason="+10.4% to +15.7% per episode: ours runs faster than the "
+                            "reference's car beyond twice full throttle")),
+])
+def test_original_car_under_gaussian_actions(gaussian, mean, rows):
+    """12 recorded episodes of a Gaussian policy's samples N(mean, 1) (the original's car
+    takes them unclipped, most beyond the box): each within 10% of the reference's path."""
+    ours, ref = gaussian
+    np.testing.assert_allclose(ours[rows], ref[rows], rtol=0.10)
+
+
+def test_action_clip_per_preset():
+    """bsg14 clips every action to the box and so does the original's ball; the original's
+    car takes throttles beyond it (and drives faster), a huge finite one without diverging."""
+    def final_x(env, action, steps=300):
+        state = env.reset(jax.random.key(0))
+        step = jax.jit(env.step)
+        for _ in range(steps):
+            state = step(state, jnp.asarray(action, jnp.float32))
+        assert float(state.metrics["physics_diverged"]) == 0
+        assert float(state.metrics["invalid_action"]) == 0
+        return np.asarray(env.agent_position(state))
+
+    car14 = envs_mjx.make("car_run", preset="bsg14")
+    np.testing.assert_array_equal(final_x(car14, [-2.0, 0.0]), final_x(car14, [-1.0, 0.0]))
+    car = envs_mjx.make("car_run")
+    assert not car.config.clip_action and car14.config.clip_action
+    # Over 5 s: the drive's torque limit sets the first second's acceleration alike.
+    assert final_x(car, [-2.0, 0.0])[0] > 1.3 * final_x(car, [-1.0, 0.0])[0]
+    assert np.all(np.isfinite(final_x(car, [-1e30, 1e30], steps=20)))
+    ball = envs_mjx.make("ball_run")
+    assert ball.config.clip_action
+    np.testing.assert_array_equal(final_x(ball, [2.0, -3.0]), final_x(ball, [1.0, -1.0]))
+
+
+def test_car_configure_default_is_the_xml():
+    """The default car written into its loaded model changes nothing (car.xml holds the bsg14
+    calibration); the original's differs (its drive and tyres)."""
+    import mujoco
+
+    from envs_mjx.agents import CarAgent
+    from envs_mjx.env import ORIGINAL_CAR, XML_DIR
+
+    def model_bytes(agent=None, clip=True):
+        m = mujoco.MjModel.from_xml_path(str(XML_DIR / "car_run.xml"))
+        if agent is not None:
+            agent.configure(m, clip)
+        buf = np.zeros(mujoco.mj_sizeModel(m), np.uint8)
+        mujoco.mj_saveModel(m, None, buf)
+        return buf
+
+    np.testing.assert_array_equal(model_bytes(CarAgent()), model_bytes())
+    assert not np.array_equal(model_bytes(ORIGINAL_CAR, False), model_bytes())
+    with pytest.raises(ValueError, match="agent must be a CarAgent"):
+        envs_mjx.make("car_run", agent=envs_mjx.env.BallAgent())
 
 
 def test_no_key_reuse_under_an_outer_vmap():

@@ -12,11 +12,16 @@
      0.75 there).
      Steering: a position servo on each front hinge, heavily damped so the hinge follows its
      target with the reference's first-order lag (time constant damping / kp ~ 0.08 s).
-     Drive: a velocity servo on each wheel (four-wheel drive), force-limited. -->
+     Drive: a velocity servo on each wheel (four-wheel drive), force-limited, or (the original
+     version's calibration) one on each axle through an open differential: a fixed tendon
+     averaging the axle's two wheel spins, whose actuator puts equal torques on both. The agent
+     (envs_mjx/agents.py, CarAgent.configure) writes each preset's drive gains and tyre friction
+     into the loaded model and switches the set it does not use off; the values here are the
+     bsg14 calibration. Tyre friction is the contact's (priority 1 over the floor's). -->
 <mujoco>
   <default>
     <default class="wheel">
-      <geom type="sphere" size="0.15" mass="0.34" condim="3" rgba="0.15 0.15 0.15 1"/>
+      <geom type="sphere" size="0.15" mass="0.34" condim="3" priority="1" rgba="0.15 0.15 0.15 1"/>
       <joint type="hinge" axis="0 1 0" damping="0" armature="0.1"/>
     </default>
     <!-- Drive: force = kv (w_max u - qvel), |force| <= f_max, u the throttle in [-1, 1]:
@@ -70,6 +75,16 @@
       </body>
     </body>
   </worldbody>
+  <tendon>
+    <fixed name="axle_front">
+      <joint joint="wheel_front_left" coef="0.5"/>
+      <joint joint="wheel_front_right" coef="0.5"/>
+    </fixed>
+    <fixed name="axle_rear">
+      <joint joint="wheel_rear_left" coef="0.5"/>
+      <joint joint="wheel_rear_right" coef="0.5"/>
+    </fixed>
+  </tendon>
   <actuator>
     <position name="steer_left" joint="steer_left" kp="20" ctrlrange="-0.5 0.5"/>
     <position name="steer_right" joint="steer_right" kp="20" ctrlrange="-0.5 0.5"/>
@@ -77,5 +92,10 @@
     <general name="drive_front_right" joint="wheel_front_right" class="drive"/>
     <general name="drive_rear_left" joint="wheel_rear_left" class="drive"/>
     <general name="drive_rear_right" joint="wheel_rear_right" class="drive"/>
+    <!-- The differentials: off here (no gain, no bias); CarAgent.configure sets them. -->
+    <general name="drive_axle_front" tendon="axle_front" class="drive" gainprm="0" biasprm="0 0 0"
+             forcerange="-5 5"/>
+    <general name="drive_axle_rear" tendon="axle_rear" class="drive" gainprm="0" biasprm="0 0 0"
+             forcerange="-5 5"/>
   </actuator>
 </mujoco>
