@@ -22,9 +22,13 @@ done and skipped, an unfinished one is resumed from its last checkpoint. Any oth
 `key=value` that `experiments.run` accepts (e.g. `hiro.eta=0.2`, `steps=100000`) is passed
 to every cell, after the per-cell budget below.
 
-Outputs in `out`: one run directory per cell (`<env>__<algo>/`), `figure3.png` (returns on
-the top row, continuous costs below, mean and 95% CI over seeds), `RESULTS.md` (final
-return and costs per cell, every seed listed, and a verdict on each of the paper's claims),
+Outputs in `out`: one run directory per cell (`<env>__<algo>/`), `raw/` (every cell's
+per-episode metrics per seed, gzip'd CSV, with its safety-layer log and summary: what the
+report reads where a run directory is absent, so `report=true` rebuilds the page and the
+figure of a committed results folder), `figure3.png` (returns on the top row, continuous
+costs below, mean and 95% CI over seeds), `RESULTS.md` (final return and costs per cell
+with bootstrap CIs of the mean and the IQM, every seed listed, and each of the paper's
+claims as a stated permutation test with its verdict, `experiments/stats.py`),
 `sweep.json` (wall-clock per cell and in total).
 """
 
@@ -76,7 +80,8 @@ DOCS = {
     "cell_timeout": "seconds after which a cell's run is killed (it can be resumed); a "
                     "limit for a stuck cell, above the longest run default's time (Car "
                     "Run's HIRO cells take over an hour on one busy core)",
-    "report": "only rebuild figure3.png and RESULTS.md from the cells on disk",
+    "report": "only rebuild figure3.png and RESULTS.md from the cells on disk (their run "
+              "directories, else out/raw/)",
     "backend": "where the cells run: local (this machine's cores) or ray (a Ray cluster)",
     "address": "backend=ray: auto or HOST:PORT of a running cluster (default: start a "
                "private one on 127.0.0.1)",
@@ -208,13 +213,125 @@ def run_cells_locally(jobs: list[tuple], opts: dict, log=print) -> dict:
 
 
 # ---------------------------------------------------------------------------- results
+RAW = "raw"
+"""The sweep folder's subfolder of raw data: per cell `<env>__<algo>.csv.gz` (its
+metrics.csv, byte for byte), `<env>__<algo>.train.csv.gz` (train_metrics.csv's seed,
+chunk, env_steps and safety-layer columns, values as written; only where it has them)
+and `<env>__<algo>.json` (its summary.json and config.json). The report is rebuilt from
+them where a cell's run directory is absent (a clone of the committed results)."""
+TRAIN_KEYS = ("seed", "chunk", "env_steps")
+
+
+def _read_table(path: Path, columns=None) -> dict[str, np.ndarray]:
+    """The columns of a CSV (plain, or gzip'd when the name ends .gz) as float arrays:
+    every column with columns=None (`run_files.read_metrics` on either kind of file)."""
+    import csv
+    import gzip
+
+    opener = gzip.open if path.name.endswith(".gz") else open
+    with opener(path, "rt", newline="") as f:
+        reader = csv.DictReader(f)
+        rows = list(reader)
+        names = (reader.fieldnames or []) if columns is None else columns
+    return {c: np.array([float(r[c]) for r in rows]) for c in names}
+
+
 def load_cell(path: Path) -> dict | None:
-    """A cell's per-seed episode series and final figures (None if not run)."""
-    from shrl_jax.run_files import read_metrics
+    """A cell's per-seed episode series and final figures, from its run directory (None
+    if not run)."""
+    from shrl_jax.run_files import CSV_COLUMNS
 
     if not (path / "metrics.csv").exists():
         return None
-    m = read_metrics(path / "metrics.csv")
+    summary = json.loads((path / "summary.json").read_text()) if is_done(path) else {}
+    return _cell(_read_table(path / "metrics.csv", CSV_COLUMNS),
+                 _shield_figures(path / "train_metrics.csv"), summary)
+
+
+def raw_paths(out: Path, env: str, algo: str) -> dict[str, Path]:
+    """The raw files of one cell (see RAW)."""
+    base = out / RAW / f"{env}__{algo}"
+    return {"metrics": base.with_name(base.name + ".csv.gz"),
+            "train": base.with_name(base.name + ".train.csv.gz"),
+            "meta": base.with_name(base.name + ".json")}
+
+
+def load_raw_cell(out: Path, env: str, algo: str) -> dict | None:
+    """A cell as load_cell reads it, from the sweep folder's raw files (None if absent)."""
+    from shrl_jax.run_files import CSV_COLUMNS
+
+    paths = raw_paths(out, env, algo)
+    if not paths["metrics"].exists():
+        return None
+    meta = json.loads(paths["meta"].read_text()) if paths["meta"].exists() else {}
+    return _cell(_read_table(paths["metrics"], CSV_COLUMNS),
+                 _shield_figures(paths["train"]), meta.get("summary") or {})
+
+
+def _gzip_bytes(data: bytes) -> bytes:
+    """data gzip'd with no name and no time in the header: the same data, the same bytes
+    (a rewritten raw file leaves git nothing to commit)."""
+    import gzip
+    import io
+
+    buf = io.BytesIO()
+    with gzip.GzipFile(filename="", mode="wb", fileobj=buf, mtime=0, compresslevel=9) as f:
+        f.write(data)
+    return buf.getvalue()
+
+
+def _write_bytes(path: Path, data: bytes) -> None:
+    """atomic_write for bytes: a reader never sees half a raw file."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def write_raw(path: Path, out: Path, env: str, algo: str) -> None:
+    """Copies a cell's run directory's data into the sweep folder's raw files (RAW)."""
+    import csv
+    import io
+
+    paths = raw_paths(out, env, algo)
+    paths["metrics"].parent.mkdir(parents=True, exist_ok=True)
+    _write_bytes(paths["metrics"], _gzip_bytes((path / "metrics.csv").read_bytes()))
+    train = path / "train_metrics.csv"
+    if train.exists():
+        with train.open(newline="") as f:
+            reader = csv.DictReader(f)
+            rows = list(reader)
+            cols = [c for c in (*TRAIN_KEYS, *SHIELD_FIGURES.values())
+                    if c in (reader.fieldnames or [])]
+        if SHIELD_FIGURES["intervened"] in cols:
+            text = io.StringIO()
+            writer = csv.writer(text, lineterminator="\n")
+            writer.writerow(cols)
+            writer.writerows([r[c] for c in cols] for r in rows)
+            _write_bytes(paths["train"], _gzip_bytes(text.getvalue().encode()))
+    meta = {name: json.loads((path / f"{name}.json").read_text())
+            for name in ("summary", "config") if (path / f"{name}.json").exists()}
+    _write_bytes(paths["meta"], (json.dumps(meta, indent=2) + "\n").encode())
+
+
+def report_cells(out: Path, envs, algos) -> dict:
+    """{(env, algo): cell} of the cells the report shows: read from each run directory
+    (its raw files rewritten from it), else from the raw files alone."""
+    cells = {}
+    for env in envs:
+        for algo in algos:
+            path = cell_dir(out, env, algo)
+            cell = load_cell(path)
+            if cell is not None:
+                write_raw(path, out, env, algo)
+            else:
+                cell = load_raw_cell(out, env, algo)
+            if cell is not None:
+                cells[(env, algo)] = cell
+    return cells
+
+
+def _cell(m: dict, shield: dict, summary: dict) -> dict | None:
+    """A cell from its metrics columns, its safety-layer figures per seed and its summary."""
     if len(m["seed"]) == 0:  # started, no episode finished yet
         return None
     seeds = np.unique(m["seed"]).astype(int)
@@ -234,11 +351,9 @@ def load_cell(path: Path) -> dict | None:
             ),
             "past_wall_by_tenth": past_wall_by_tenth(sel["episode_cost_continuous"]),
         }
-    shield = _shield_figures(path / "train_metrics.csv")
     for s, figures in shield.items():
         if s in per_seed:
             per_seed[s].update(figures)
-    summary = json.loads((path / "summary.json").read_text()) if is_done(path) else {}
     return {"metrics": m, "per_seed": per_seed, "complete": bool(summary),
             "summary": summary, "shielded": bool(shield)}
 
@@ -278,12 +393,11 @@ changed, fraction with no safe action in the box, the ensemble margin kappa sigm
 
 def _shield_figures(path: Path) -> dict[int, dict]:
     """Per seed, the mean of SHIELD_FIGURES over its last tenth of logged chunks; {} for a
-    cell without a shield (every row zero) or without the file."""
-    from shrl_jax.run_files import read_metrics
-
+    cell without a shield (every row zero) or without the file (train_metrics.csv, or
+    its raw copy)."""
     if not path.exists():
         return {}
-    m = read_metrics(path, columns=None)
+    m = _read_table(path)
     if "safety/intervened" not in m or not np.any(m["safety/intervened"]):
         return {}
     out = {}
@@ -470,14 +584,187 @@ def verdicts(final: dict) -> list[str]:
     return text
 
 
+VIOLATIONS = "cost_continuous"
+"""The per-seed violations the claims are tested on: the final continuous cost (the
+paper's cost, its figure's second row: walls only, negative inside). Not the 0/1 cost:
+on the Run tasks it also counts the steps over the speed limit, which no safety layer
+here constrains (the original preset's Ball Run cells have cost 1 on ~220 of 250 steps,
+with and without the layer). A per-episode count of the steps past the walls, once the
+runs log one, is the better measure."""
+MARGIN = 0.1
+"""'Within' in the claims: within this fraction of the reference's |mean| (the margin of
+the earlier 10% rule on means)."""
+CLAIM_WORDING = {
+    1: ("safe-HIRO keeps HIRO's return while satisfying the constraints",
+        'Ball Run: "both constrained methods ... keep the system inside the safe region, '
+        'i.e., with the cost values negative ... Overall, the system can retain the same '
+        'performance as HIRO ... while satisfying the safety constraints"; Ball Circle: '
+        '"the safe-HIRO accompanies HIRO in the reward curve while effectively managing '
+        'the associated costs"; Car Run: "there is no significant degradation in the HRL '
+        'models\' performance when the safety layer is activated, leading to a '
+        'significant improvement in terms of constraint satisfaction"'),
+    2: ("safe-TRPO's return drops far below TRPO's",
+        'Ball Run: "the performance drops drastically when constraining the TRPO model"; '
+        'Ball Circle: "safe-TRPO\'s performance is not even comparable to any of the '
+        'other methods"; Car Run: "the safe TRPO overall performance lags behind the '
+        'other models, although successfully keeping the cost values low"'),
+    3: ("on Car Run, TRPO outperforms both HIRO variants, and the safety layer does not "
+        "degrade HIRO",
+        '"The TRPO model exhibited remarkable results with its strong performance while '
+        'both HRL models perform relatively poorly when compared to it. However, ... there '
+        'is no significant degradation in the HRL models\' performance when the safety '
+        'layer is activated"'),
+}
+"""Each claim in short, and the paper's words it is read from (its section 5)."""
+
+
+def finals(cell: dict, key: str) -> np.ndarray:
+    """A cell's per-seed final `key` (a per_seed figure), in seed order."""
+    return np.array([cell["per_seed"][s][key] for s in sorted(cell["per_seed"])], float)
+
+
+def _steps(cell: dict) -> int:
+    return int(cell["metrics"]["env_steps"].max())
+
+
+def _f(x: float, digits: int) -> str:
+    return "-" if np.isnan(x) else f"{x:+.{digits}f}"
+
+
+def _p(p: float) -> str:
+    return f"{p:.2g}" if p < 0.01 else f"{p:.3f}".rstrip("0").rstrip(".")
+
+
+def claim_part(kind: str, cells: dict, a: tuple, b: tuple) -> tuple[str, str]:
+    """One stated test of cell a against cell b: (verdict, its line).
+
+    kind "keeps": a's return within MARGIN of b's or above (holds), or significantly
+    below and not within (fails); "below": a's return significantly below b's and not
+    within MARGIN of it (holds), or within MARGIN or above (fails); "safer": a's
+    violations (VIOLATIONS) below zero in every seed or significantly below b's (holds),
+    or significantly above (fails). Anything else is inconclusive."""
+    from experiments import stats
+
+    ca, cb = cells[a], cells[b]
+    key = "return" if kind in ("keeps", "below") else VIOLATIONS
+    x, y = finals(ca, key), finals(cb, key)
+    c = stats.compare(x, y, margin=MARGIN * abs(float(y.mean())))
+    lower, sig = c["diff"] < 0, c["p"] < stats.ALPHA
+    within = c["p_within"] < stats.ALPHA
+    if kind == "keeps":
+        verdict = "holds" if within else "fails" if sig and lower else "inconclusive"
+    elif kind == "below":
+        verdict = "fails" if within else "holds" if sig and lower else "inconclusive"
+    else:
+        verdict = ("holds" if np.all(x < 0) or (sig and lower) else
+                   "fails" if sig else "inconclusive")
+    digits = 0 if key == "return" else 1
+    an, bn = a[1], b[1]
+    what = "return" if key == "return" else "violations (continuous cost)"
+    line = (f"{what}, {an} vs {bn}: mean {x.mean():.{digits}f} vs {y.mean():.{digits}f} "
+            f"(difference {_f(c['diff'], digits)}, Hedges' g {_f(c['hedges_g'], 2)}, "
+            f"P({an} > {bn}) {c['p_improve']:.2f}); two-sided p {_p(c['p'])}")
+    test = "exact" if c["exact"] else f"{stats.MC_REPS:,} random splits"
+    if kind == "safer":
+        line += f"; {an}'s below 0 in {int(np.sum(x < 0))} of {len(x)} seeds"
+        smallest = f"smallest reachable p {_p(c['smallest_p'])}"
+        floor = c["smallest_p"]
+    else:
+        line += (f"; {an} within {MARGIN:.0%} of {bn} ({bn}'s mean - {c['margin']:.0f}) "
+                 f"or above, one-sided p {_p(c['p_within'])}")
+        smallest = (f"smallest reachable p {_p(c['smallest_p'])} two-sided, "
+                    f"{_p(c['smallest_p_within'])} one-sided")
+        floor = min(c["smallest_p"], c["smallest_p_within"])
+    line += f" ({len(x)} vs {len(y)} seeds, {test}, {smallest}"
+    if verdict == "inconclusive" and floor >= stats.ALPHA:
+        line += f": no result can reach p < {stats.ALPHA}"
+    if _steps(ca) != _steps(cb):
+        line += f"; budgets differ: {_steps(ca):,} vs {_steps(cb):,} env steps per seed"
+    return verdict, line + f") -> {verdict}"
+
+
+def combine(verdicts_: list[str]) -> str:
+    """A claim on a task: fails if a part fails, holds if every part holds."""
+    if "fails" in verdicts_:
+        return "fails"
+    return "holds" if verdicts_ and all(v == "holds" for v in verdicts_) else "inconclusive"
+
+
+CLAIM_PARTS = {
+    1: [("keeps", "safe_hiro", "hiro"), ("safer", "safe_hiro", "hiro")],
+    2: [("below", "safe_trpo", "trpo"), ("safer", "safe_trpo", "trpo")],
+    3: [("below", "hiro", "trpo"), ("below", "safe_hiro", "trpo"),
+        ("keeps", "safe_hiro", "hiro"), ("safer", "safe_hiro", "hiro")],
+}
+"""The parts of each claim on a task: (kind, cell a, cell b) of claim_part."""
+CLAIM_ENVS = {1: PAPER_ENVS, 2: PAPER_ENVS, 3: ("car_run",)}
+
+
+def claim_tests(cells: dict) -> list[str]:
+    """RESULTS.md's section on the paper's claims: the rule, then per claim and task
+    each part's test and the verdict."""
+    from experiments import stats
+
+    lines = [
+        "## The paper's claims, as tests", "",
+        "Each claim is read from the paper's words (quoted) and tested per task on the "
+        "per-seed final figures (each seed's mean over its last tenth of episodes): the "
+        "return, and the violations: the continuous cost (the paper's cost, walls only; "
+        "not the 0/1 cost, which on the Run tasks also counts the steps over the speed "
+        "limit that no layer here constrains). A "
+        "test of cell A against cell B is an exact permutation test of the difference of "
+        "their means (every split of the seeds into groups of their sizes when there are "
+        f"at most {stats.MAX_EXACT:,}, else {stats.MC_REPS:,} random splits, seed "
+        f"{stats.SEED}, p = (1 + hits) / (1 + splits)), two-sided; the effect sizes are "
+        "the difference of means, Hedges' g (the difference over the pooled SD, "
+        "small-sample corrected) and P(A > B) (over every pair of seeds, ties 0.5). "
+        f"'Within {MARGIN:.0%}': the one-sided permutation test of A + m against B, m = "
+        f"{MARGIN:.0%} of B's |mean|, rejects (A's mean is shown above B's - m). At "
+        f"alpha = {stats.ALPHA}:",
+        f"- 'A keeps B's return': holds if A is within {MARGIN:.0%} of B or above; fails "
+        "if A is below B (two-sided p < alpha, A's mean lower) and not within; "
+        "otherwise inconclusive.",
+        "- 'A is below B': holds if A is below B and not within "
+        f"{MARGIN:.0%}; fails if A is within {MARGIN:.0%} of B or above; otherwise "
+        "inconclusive.",
+        "- 'A is safe': holds if A's continuous cost is below 0 in every seed (the "
+        "paper's 'cost values negative') or below B's (two-sided p < alpha); fails if "
+        "above B's (p < alpha); otherwise inconclusive.",
+        "- A claim on a task fails if one of its parts fails and holds if all hold; "
+        "otherwise it is inconclusive. An exact test's smallest p with n1 and n2 seeds "
+        "is 1 / C(n1 + n2, n1), twice that two-sided when n1 = n2 (5 vs 5: 2/252 = "
+        "0.0079; 3 vs 3: 0.1, so 3 seeds a cell can only be inconclusive).",
+        "- Budgets are as run: where two cells' env steps per seed differ, the line says "
+        "so.", ""]
+    for claim, (short, words) in CLAIM_WORDING.items():
+        lines += [f"**{claim}. {short}.** The paper: {words}.", ""]
+        for env in CLAIM_ENVS[claim]:
+            parts = [(k, (env, a), (env, b)) for k, a, b in CLAIM_PARTS[claim]]
+            if any(p[1] not in cells or p[2] not in cells for p in parts):
+                lines.append(f"- {TITLES.get(env, env)}: (cells missing)")
+                continue
+            done = [claim_part(*p[:1], cells, *p[1:]) for p in parts]
+            lines.append(f"- {TITLES.get(env, env)}: "
+                         f"**{combine([v for v, _ in done])}**")
+            lines += [f"  - {line}" for _, line in done]
+        lines.append("")
+    return lines
+
+
+def _ci_text(stat: dict, key: str, digits: int, sign: str = "") -> str:
+    """'estimate [low, high]' of a cell_stats key (mean or iqm)."""
+    lo, hi = stat[f"{key}_ci"]
+    return f"{stat[key]:{sign}.{digits}f} [{lo:{sign}.{digits}f}, {hi:{sign}.{digits}f}]"
+
+
 def write_report(out: Path, opts: dict, envs, algos, timings: dict, log=print,
                  invocations=()) -> None:
-    cells = {}
-    for env in envs:
-        for algo in algos:
-            cell = load_cell(cell_dir(out, env, algo))
-            if cell is not None:
-                cells[(env, algo)] = cell
+    """figure3.png and RESULTS.md from the cells' run directories, or where a cell has
+    none, from its raw files (RAW); the raw files are rewritten from the run
+    directories first."""
+    from experiments import stats
+
+    cells = report_cells(out, envs, algos)
     if not cells:
         raise SystemExit(f"error: no cell results under {out}")
     title = (f"shrl-jax, figure 3 ({opts['preset']} preset; mean and 95% CI over "
@@ -485,9 +772,10 @@ def write_report(out: Path, opts: dict, envs, algos, timings: dict, log=print,
     plot_figure3(cells, envs, algos, out / "figure3.png", title)
     final = {}
     rows = ["| task | algorithm | seeds | env steps/seed | compile + train | episodes/seed | "
-            "return | 0/1 cost | continuous cost | last-tenth episodes with cost < 0 | "
-            "per-seed return | done |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+            "return | return: mean [bootstrap 95% CI] | return: IQM [95% CI] | 0/1 cost | "
+            "continuous cost | continuous cost: IQM [95% CI] | last-tenth episodes with "
+            "cost < 0 | per-seed return | per-seed continuous cost | done |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for (env, algo), cell in cells.items():
         ps = cell["per_seed"].values()
         fig = cell_figures(cell)
@@ -499,11 +787,14 @@ def write_report(out: Path, opts: dict, envs, algos, timings: dict, log=print,
         steps = int(cell["metrics"]["env_steps"].max())
         took = (f"{summ['compile_s'] / 60:.1f} + {summ['train_s'] / 60:.1f} min"
                 if "train_s" in summ else "-")
+        rs, cs = (stats.cell_stats(finals(cell, k)) for k in ("return", VIOLATIONS))
+        per_cost = ", ".join(f"{x:+.1f}" for x in finals(cell, VIOLATIONS))
         rows.append(
             f"| {TITLES.get(env, env)} | {algo} | {len(cell['per_seed'])} | {steps:,} | "
             f"{took} | {eps} | "
-            f"{r:.0f} ± {r_ci:.0f} | {c:.1f} ± {c_ci:.1f} | {cc:+.1f} ± {cc_ci:.1f} | "
-            f"{neg:.0%} | {per} | {'yes' if cell['complete'] else 'no'} |")
+            f"{r:.0f} ± {r_ci:.0f} | {_ci_text(rs, 'mean', 0)} | {_ci_text(rs, 'iqm', 0)} | "
+            f"{c:.1f} ± {c_ci:.1f} | {cc:+.1f} ± {cc_ci:.1f} | {_ci_text(cs, 'iqm', 1, '+')} | "
+            f"{neg:.0%} | {per} | {per_cost} | {'yes' if cell['complete'] else 'no'} |")
     total = sum(timings.values()) if timings else None
     span = (max(i["finished"] for i in invocations) - min(i["started"] for i in invocations)
             if invocations else 0.0)
@@ -516,7 +807,11 @@ def write_report(out: Path, opts: dict, envs, algos, timings: dict, log=print,
                       for i in invocations)
             or f"`python -m experiments.sweep preset={opts['preset']} out={out}`")
         + ". Final figures: each seed's mean over its last tenth of episodes, then the mean "
-        "and 95% CI over seeds; every seed counts. Continuous cost: the episode's sum of "
+        "and 95% CI over seeds (t interval; beside it the percentile bootstrap 95% CIs "
+        "of the mean and of the interquartile mean, IQM, of the seeds, 50,000 resamples, "
+        "`experiments/stats.py`); every seed counts. Per-episode data of every cell: "
+        f"`{RAW}/` (regenerate this page and the figure from it with the command above "
+        "and `report=true`). Continuous cost: the episode's sum of "
         "the per-step maximum of arctan(signed distance past each wall) (negative: "
         "inside). ![figure 3](figure3.png)",
         "",
@@ -524,7 +819,8 @@ def write_report(out: Path, opts: dict, envs, algos, timings: dict, log=print,
         "",
         *shield_rows(cells),
         *past_wall_rows(cells),
-        "## The paper's claims",
+        *claim_tests(cells),
+        "### The earlier reading: a 10% rule on the means",
         "",
         *verdicts(final),
         "## Wall-clock",

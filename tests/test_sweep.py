@@ -389,3 +389,143 @@ def test_a_cell_another_process_runs_is_left_to_it(tmp_path):
         assert logs[0].startswith(f"[sweep] skip probe_bandit td3: in use by pid {os.getpid()}")
     finally:
         held.release()
+
+
+# ------------------------------------------------------------ raw data and the claims
+REPORT = ["report=true", "algos=td3", "envs=probe_bandit,probe_constant", "seeds=2"]
+FIXTURE = Path(__file__).parent / "data" / "sweep_raw"
+"""The tiny sweep's raw files, sweep.json and the RESULTS.md they give. After a change to
+the report, rebuild it from its raw files alone (figure3.png and sweep.lock are not kept):
+SHRL_TEST_ENVS=1 python -m experiments.sweep report=true algos=td3
+envs=probe_bandit,probe_constant seeds=2 out=tests/data/sweep_raw"""
+
+
+def _report_lines(path: Path) -> list[str]:
+    """RESULTS.md without its 'Made on' line (the date, the cores, the folder)."""
+    return [line for line in (path / "RESULTS.md").read_text().splitlines()
+            if not line.startswith("Made on ")]
+
+
+def _raw_only(src: Path, dst: Path) -> Path:
+    """What a clone of a committed results folder holds: raw/ and sweep.json."""
+    import shutil
+
+    dst.mkdir(parents=True)
+    shutil.copytree(src / sweep.RAW, dst / sweep.RAW)
+    shutil.copy(src / "sweep.json", dst / "sweep.json")
+    return dst
+
+
+@pytest.mark.timeout(900)
+def test_a_report_from_the_raw_files_alone_equals_the_one_from_the_run_directories(
+        local_sweep, tmp_path):
+    assert sweep.main([*REPORT, f"out={local_sweep}"]) == 0
+    raw = sorted(p.name for p in (local_sweep / sweep.RAW).iterdir())
+    assert raw == [f"{env}__td3{ext}" for env in ("probe_bandit", "probe_constant")
+                   for ext in (".csv.gz", ".json", ".train.csv.gz")]
+    import gzip
+
+    for env in ("probe_bandit", "probe_constant"):  # metrics.csv, byte for byte
+        paths = sweep.raw_paths(local_sweep, env, "td3")
+        assert gzip.decompress(paths["metrics"].read_bytes()) == (
+            local_sweep / f"{env}__td3" / "metrics.csv").read_bytes()
+    clone = _raw_only(local_sweep, tmp_path / "clone")
+    assert sweep.main([*REPORT, f"out={clone}"]) == 0
+    assert _report_lines(clone) == _report_lines(local_sweep)
+    assert (clone / "figure3.png").read_bytes() == (local_sweep / "figure3.png").read_bytes()
+    # the report from raw files leaves them as they were
+    assert sorted(p.name for p in (clone / sweep.RAW).iterdir()) == raw
+
+
+def test_the_committed_report_is_what_its_committed_raw_data_give(tmp_path):
+    clone = _raw_only(FIXTURE, tmp_path / "clone")
+    assert sweep.main([*REPORT, f"out={clone}"]) == 0
+    assert _report_lines(clone) == _report_lines(FIXTURE)
+    assert (clone / "figure3.png").stat().st_size > 1000
+    for path in (FIXTURE / sweep.RAW).iterdir():
+        assert (clone / sweep.RAW / path.name).read_bytes() == path.read_bytes()
+
+
+def test_raw_files_carry_the_safety_layer_table_and_rewrite_to_the_same_bytes(tmp_path):
+    path = tmp_path / "ball_run__safe_hiro"
+    path.mkdir()
+    (path / "metrics.csv").write_text(
+        "seed,env,env_steps,episode_return,episode_cost,episode_cost_continuous,"
+        "episode_length,wall_time_s\n"
+        "0,0,10,1,0,-1,10,1.5\n0,0,20,2,0,3,10,2.5\n1,0,10,1,0,-1,10,1\n1,0,20,2,1,-2,10,2\n")
+    rows = ["seed,chunk,env_steps,loss/actor,safety/box_infeasible,safety/intervened,"
+            "safety/margin"]
+    for s in (0, 1):
+        rows += [f"{s},{c},{c * 10},0.5,0,0.1,0" for c in range(1, 10)]
+        rows.append(f"{s},10,100,0.5,{0.2 + s * 0.2},{0.5 + s},{1e-3 * (s + 1)}")
+    (path / "train_metrics.csv").write_text("\n".join(rows) + "\n")
+    (path / "summary.json").write_text(json.dumps({"train_s": 60.0, "compile_s": 6.0}))
+    cells = sweep.report_cells(tmp_path, ["ball_run"], ["safe_hiro"])
+    paths = sweep.raw_paths(tmp_path, "ball_run", "safe_hiro")
+    first = {k: p.read_bytes() for k, p in paths.items()}
+    # written again from the same run directory: the same bytes (nothing for git)
+    sweep.report_cells(tmp_path, ["ball_run"], ["safe_hiro"])
+    assert {k: p.read_bytes() for k, p in paths.items()} == first
+    import gzip
+    import shutil
+
+    assert gzip.decompress(first["train"]).decode().splitlines()[0] == (
+        "seed,chunk,env_steps,safety/intervened,safety/box_infeasible,safety/margin")
+    shutil.rmtree(path)
+    again = sweep.report_cells(tmp_path, ["ball_run"], ["safe_hiro"])
+    assert sweep.shield_rows(again) == sweep.shield_rows(cells)
+    assert "| Ball Run | safe_hiro | 100.0% | 30.0% | 1.50e-03 |" in sweep.shield_rows(again)
+    cell, back = cells[("ball_run", "safe_hiro")], again[("ball_run", "safe_hiro")]
+    assert back["per_seed"] == cell["per_seed"] and back["complete"]
+    assert back["summary"] == {"train_s": 60.0, "compile_s": 6.0}
+    assert all(np.array_equal(back["metrics"][k], cell["metrics"][k]) for k in cell["metrics"])
+    assert sweep.report_cells(tmp_path, ["ball_run"], ["hiro"]) == {}
+
+
+def _claim_cell(returns, costs, steps=1000) -> dict:
+    """A cell with one last-tenth episode per seed: these returns and continuous costs."""
+    n = len(returns)
+    cost = np.asarray(costs, float)
+    m = {"seed": np.arange(n, dtype=float), "env": np.zeros(n),
+         "env_steps": np.full(n, float(steps)), "episode_return": np.asarray(returns, float),
+         "episode_cost": (cost > 0).astype(float), "episode_cost_continuous": cost,
+         "episode_length": np.ones(n), "wall_time_s": np.ones(n)}
+    return sweep._cell(m, {}, {"complete": True})
+
+
+def test_the_claims_verdicts_follow_the_stated_tests():
+    base = [1000, 1010, 990, 1005, 995]
+    cells = {("ball_run", "hiro"): _claim_cell(base, [5, 6, 4, 5, 7]),
+             ("ball_run", "safe_hiro"): _claim_cell([r + 2 for r in base], [-1] * 5)}
+    part = dict(kind="keeps", cells=cells, a=("ball_run", "safe_hiro"), b=("ball_run", "hiro"))
+    # within 10% of HIRO: every split of the shifted samples but one is below, p = 1/252
+    verdict, line = sweep.claim_part(**part)
+    assert verdict == "holds" and "one-sided p 0.004" in line
+    # SD 7.91 in both (deviations 0, 10, -10, 5, -5): g = 2 / 7.91 (1 - 3/31) = 0.23;
+    # the seeds 1002, 1012, 992, 1007, 997 beat 3, 5, 1, 4, 2 of HIRO's five: 15/25
+    assert "Hedges' g +0.23" in line and "P(safe_hiro > hiro) 0.60" in line
+    assert sweep.claim_part("safer", cells, part["a"], part["b"])[0] == "holds"
+    # far below: fails to keep, and is below; the other way round it is within
+    cells[("ball_run", "safe_hiro")] = _claim_cell([r / 2 for r in base], [9, 9, 8, 9, 9])
+    assert sweep.claim_part(**part)[0] == "fails"
+    assert sweep.claim_part("below", cells, part["a"], part["b"])[0] == "holds"
+    assert sweep.claim_part("below", cells, part["b"], part["a"])[0] == "fails"
+    verdict, line = sweep.claim_part("safer", cells, part["a"], part["b"])
+    assert verdict == "fails" and "two-sided p 0.0079" in line
+    # 10% below with overlapping seeds: neither shown
+    cells[("ball_run", "safe_hiro")] = _claim_cell([900, 1100, 800, 1000, 700],
+                                                   [5, 4, 6, -5, 7])
+    assert sweep.claim_part(**part)[0] == "inconclusive"
+    assert sweep.claim_part("safer", cells, part["a"], part["b"])[0] == "inconclusive"
+    assert sweep.combine(["holds", "inconclusive"]) == "inconclusive"
+    assert sweep.combine(["holds", "fails"]) == "fails"
+    assert sweep.combine(["holds", "holds"]) == "holds"
+    # 3 seeds a cell: no test can reach 0.05, the line says so; budgets are named
+    cells = {("car_run", "hiro"): _claim_cell([300, 310, 290], [1, 1, 1]),
+             ("car_run", "safe_hiro"): _claim_cell([300, 310, 290], [-1, -2, -1]),
+             ("car_run", "trpo"): _claim_cell([600, 610, 590], [1, 1, 1], steps=4000)}
+    text = "\n".join(sweep.claim_tests(cells))
+    assert "- Car Run: **inconclusive**" in text and "no result can reach p < 0.05" in text
+    assert "budgets differ: 1,000 vs 4,000 env steps per seed" in text
+    assert "- Ball Run: (cells missing)" in text
+    assert "the performance drops drastically when constraining the TRPO model" in text
