@@ -1,9 +1,9 @@
 """The safety tasks as brax `Env`s, stepped by MuJoCo (MJX or C) inside jitted programs.
 
 One env step (as in the reference): a non-finite action becomes zero (and is counted), the action
-is clipped to [-1, 1] (`ACTION_BOUND`; not for the original's car, `EnvConfig.clip_action`), physics runs for `dt` in `n_substeps` steps of the
-chosen backend (`envs_mjx.physics`: MJX, or MuJoCo C on a CPU; the agent's wrench is applied on
-every substep), and reward, cost and observation are computed from the post-step state.
+is clipped to [-1, 1] (`ACTION_BOUND`; not for the original's car, `EnvConfig.clip_action`),
+physics runs for `dt` in `n_substeps` steps of the chosen backend (`envs_mjx.physics`: MJX,
+or MuJoCo C on a CPU; the agent's wrench is applied on every substep), and reward, cost and observation are computed from the post-step state.
 Episodes never terminate; `EpisodeWrapper` or `envs_mjx.wrappers.wrap_for_training` truncates
 them at `env.episode_length`.
 """

@@ -188,7 +188,8 @@ def main(argv: list[str]) -> int:
                 rec = np.load(data / f"car_run_{name}.npz")
                 if name not in replayed:
                     replayed[name] = replay_stacked(env, replay, rec)
-                ref_each, ours_each = path_lengths(rec["pos"][rows]), path_lengths(replayed[name][rows])
+                ref_each = path_lengths(rec["pos"][rows])
+                ours_each = path_lengths(replayed[name][rows])
                 err = 100 * (ours_each / ref_each - 1)
                 print(f"{name}, {label} ({len(ref_each)} episodes): path in total reference "
                       f"{ref_each.sum():.1f} m, ours {ours_each.sum():.1f} m "
