@@ -104,16 +104,18 @@ class _Packing:
 
 
 @functools.cache
-def _programs(name: str, dt: float, n_substeps: int | None, backend: str):
+def _programs(name: str, config: EnvConfig, backend: str):
     """The jitted batched reset, step and lane select of one task's physics, on packed state.
 
-    Shared by every env object with the same physics (task, timing and backend), whatever its
+    `config` is the task's whole variant (timing, action clipping, the agent's calibration:
+    the original preset's car differs from bsg14's in all three) with episode_length 1.
+    Shared by every env object with the same physics (task, variant and backend), whatever its
     batch size or episode length (steps are counted on the host): a second env, or
     Gymnasium's SyncVectorEnv of single envs, compiles nothing again. Reset takes one uint32
     seed per lane; outputs come back packed too (one float32 array), with the packings that
     unpack them. A reset's outputs are a step's less the reward (see STEP_INFO).
     """
-    env = SafetyEnv(name, EnvConfig(dt=dt, episode_length=1, n_substeps=n_substeps), backend)
+    env = SafetyEnv(name, config, backend)
 
     def reset_outputs(seed):
         state = env.reset(jax.random.key(seed))
@@ -163,9 +165,9 @@ class _Lanes:
 
     def reset(self, seeds: np.ndarray) -> dict:
         if self.state is None:
-            config = self.task.config
+            physics = dataclasses.replace(self.task.config, episode_length=1)
             programs, self._reset_p, self._step_p = _programs(
-                self.task.name, config.dt, config.n_substeps, self.task.backend
+                self.task.name, physics, self.task.backend
             )
             self._reset, self._step, self._select = programs
         self.state, out = self._reset(seeds)

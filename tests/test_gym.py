@@ -3,6 +3,7 @@ env's arrays, next-step autoreset, seeding, costs, and equality with Gymnasium's
 of single envs. ball_run only: the module's envs share one task's compiled programs, whatever
 their episode length (short episodes here reach autoreset quickly)."""
 
+import dataclasses
 import warnings
 
 import numpy as np
@@ -11,6 +12,7 @@ import pytest
 # `make reference` / `make peers` replace gymnasium 1.x by the 0.28/0.29 their pins need
 gym = pytest.importorskip("gymnasium", minversion="1.0")
 
+import envs_mjx
 import envs_mjx.gym as egym
 
 ENV_ID = "shrl/SafetyBallRun-v0"
@@ -246,12 +248,24 @@ def test_make_passes_every_envs_mjx_make_keyword(monkeypatch):
     monkeypatch.setattr(egym, "_programs", programs)
     with pytest.raises(Fetched):
         env.reset(seed=0)
-    assert built == [("ball_run", pytest.approx(1 / 60), None, "mjx")]
+    name, physics, backend = built[0]
+    assert (name, backend) == ("ball_run", "mjx")
+    assert physics == dataclasses.replace(envs_mjx.PRESETS["original"]["ball_run"],
+                                          episode_length=1)
     venv = gym.make_vec(ENV_ID, num_envs=2, backend="mujoco", preset="bsg14", n_substeps=3)
     with pytest.raises(Fetched):
         venv.reset(seed=0)
-    assert built[1] == ("ball_run", pytest.approx(1 / 30), 3, "mujoco")
+    assert built[1][0] == "ball_run" and built[1][2] == "mujoco"
+    assert (built[1][1].dt, built[1][1].n_substeps) == (pytest.approx(1 / 30), 3)
     assert venv.unwrapped.task.backend == "mujoco" and venv.unwrapped.episode_length == 100
+    # the whole variant, not only its timing: the original's car is unclipped and has a
+    # calibration of its own, which the programs must be built with
+    car = gym.make("shrl/SafetyCarRun-v0", preset="original")
+    with pytest.raises(Fetched):
+        car.reset(seed=0)
+    original = envs_mjx.PRESETS["original"]["car_run"]
+    assert built[2][1] == dataclasses.replace(original, episode_length=1)
+    assert built[2][1].clip_action is False and built[2][1].agent is not None
 
 
 @pytest.mark.slow
