@@ -65,6 +65,33 @@ def ci95(x: np.ndarray) -> float:
     return float(stats.t.ppf(0.975, len(x) - 1) * np.std(x, ddof=1) / math.sqrt(len(x)))
 
 
+GOAL_FIGURES = {"goal norm (m)": ("hiro/goal_norm", 10.0),
+                "fresh goals at the x bound": ("hiro/new_goal_x_at_bound", None),
+                "fresh goals at the y bound": ("hiro/new_goal_y_at_bound", None)}
+"""train_metrics.csv's goal diagnostics: the norm of the goals in use (x 10: metres) and
+the share of fresh goals with |g_i| within 1% of the range (per window: / hiro/windows)."""
+
+
+def goal_figures(path: Path) -> dict[str, list[float]] | None:
+    """Per seed, the mean over the last tenth of its logged chunks (train_metrics.csv
+    beside the metrics file), or None if there is none."""
+    tm = path.with_name(path.name.replace("metrics", "train_metrics", 1))
+    if not tm.exists():
+        return None
+    opener = gzip.open if tm.suffix == ".gz" else open
+    with opener(tm, "rt") as f:
+        rows = list(csv.DictReader(f))
+    out = {name: [] for name in GOAL_FIGURES}
+    for s in sorted({r["seed"] for r in rows}):
+        mine = [r for r in rows if r["seed"] == s]
+        last = mine[-max(1, math.ceil(len(mine) * 0.1)):]
+        windows = np.mean([float(r["hiro/windows"]) for r in last])
+        for name, (col, scale) in GOAL_FIGURES.items():
+            v = np.mean([float(r[col]) for r in last])
+            out[name].append(float(v * scale if scale else v / windows))
+    return out
+
+
 def main(argv: list[str]) -> int:
     a_path, b_path = map(Path, argv)
     a, b = per_seed(a_path), per_seed(b_path)
@@ -79,8 +106,17 @@ def main(argv: list[str]) -> int:
         fmt = (lambda v: f"{100 * v:.0f}%") if name == "cost < 0" else (lambda v: f"{v:.1f}")
         print(f"| {name} | {fmt(xa.mean())} ± {fmt(ci95(xa))} ({', '.join(map(fmt, xa))}) | "
               f"{fmt(xb.mean())} ± {fmt(ci95(xb))} ({', '.join(map(fmt, xb))}) | "
-              f"{diff:+.1f}{'' if name != 'cost < 0' else ' (share)'} | {p:.4f} "
+              f"{f'{diff:+.1f}' if name != 'cost < 0' else f'{100 * diff:+.0f} points'} | {p:.4f} "
               f"(of {splits} splits) |")
+    ga, gb = goal_figures(a_path), goal_figures(b_path)
+    if ga and gb:
+        print("\nGoals, last tenth of each seed's logged chunks (train_metrics.csv):\n")
+        print("| figure | A (per seed) | B (per seed) |\n|---|---|---|")
+        for name in GOAL_FIGURES:
+            fmt = (lambda v: f"{v:.1f}") if name.startswith("goal norm") else (
+                lambda v: f"{100 * v:.0f}%")
+            print(f"| {name} | {fmt(np.mean(ga[name]))} ({', '.join(map(fmt, ga[name]))}) | "
+                  f"{fmt(np.mean(gb[name]))} ({', '.join(map(fmt, gb[name]))}) |")
     print(f"\nseeds A {sorted(a['return'])}, B {sorted(b['return'])}; episodes per seed "
           f"A {sorted(set(a['episodes'].values()))}, B {sorted(set(b['episodes'].values()))}")
     return 0
