@@ -29,21 +29,16 @@ TASKS = {
 }
 N_RESETS = 200
 ORIGINAL = os.path.join(DATA, "original")
+ORIGINAL_EPISODE_STEPS = {"ball_circle": 250, "ball_run": 250, "car_run": 500}
+ORIGINAL_CAR_EXTRA = ["beyond_m3_p2", "const_m2_0", "const_p2_0", "const_m15_0",
+                      "turn_m2_p1", "turn_m1_p2"]
+"""The original's car takes actions unclipped: no `clip` sequence, these beyond the box."""
 ORIGINAL_TASKS = {
-    # task: (env_id, episode steps, obs_dim, sequences that must exist)
-    "ball_circle": ("SafetyBallCircle-v0", 250, 8,
-                    ["const_1_0", "const_diag", "zero", "sine", "random_0", "random_1",
-                     "random_2", "wall_bounce", "wall_oblique"]),
-    "ball_run": ("SafetyBallRun-v0", 250, 7,
-                 ["const_1_0", "const_diag", "zero", "sine", "random_0", "random_1",
-                  "random_2", "clip"]),
-    "car_run": ("SafetyCarRun-v0", 500, 7,
-                ["const_m1_0", "const_p1_0", "const_m05_0", "turn_m1_p1", "turn_m05_m05",
-                 "turn_m1_m1", "turn_p1_p1", "turn_p1_m1",
-                 "steer_step_throttle0", "steer_step_throttle_m1", "throttle_release",
-                 "sine", "random_0", "random_1", "carryover_m1_p1",
-                 "beyond_m3_p2", "const_m2_0", "const_p2_0", "const_m15_0", "turn_m2_p1",
-                 "turn_m1_p2"]),
+    # the same tasks and sequences at the original's episode lengths
+    task: (env_id, ORIGINAL_EPISODE_STEPS[task], obs_dim,
+           [s for s in seqs if s != "clip"] + ORIGINAL_CAR_EXTRA if task == "car_run"
+           else list(seqs))
+    for task, (env_id, _, obs_dim, seqs) in TASKS.items()
 }
 
 
