@@ -103,10 +103,34 @@ class _DropOrbaxThreadErrors(logging.Filter):
         return "raised an exception" not in record.getMessage()
 
 
+def _is_late_write_callback(exc_type, exc) -> bool:
+    """A tensorstore write that finished after orbax gave up on a failed save (its event
+    loop already closed): tensorstore reports the callback's error as unraisable, from
+    its own thread and possibly after the save has returned. The save's failure itself
+    has been raised to the caller."""
+    return exc_type is RuntimeError and str(exc) == "Event loop is closed"
+
+
+def _install_late_write_filter() -> None:
+    """Drops `_is_late_write_callback` reports from `sys.unraisablehook` (once per
+    process); every other report reaches the hook that was there before."""
+    previous = sys.unraisablehook
+    if getattr(previous, "drops_late_writes", False):
+        return
+
+    def hook(report):
+        if not _is_late_write_callback(report.exc_type, report.exc_value):
+            previous(report)
+
+    hook.drops_late_writes = True
+    sys.unraisablehook = hook
+
+
 @contextlib.contextmanager
 def _quiet_orbax_errors():
     logger, drop = logging.getLogger("absl"), _DropOrbaxThreadErrors()
     logger.addFilter(drop)
+    _install_late_write_filter()
     try:
         yield
     finally:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 
 from shrl_jax.registry import RunConfig
@@ -61,3 +63,28 @@ def test_sharded_chunk_keeps_zero_size_leaves_sharded_across_calls():
         states, metrics = run(states, jnp.int32(t))
     np.testing.assert_array_equal(np.asarray(states["x"]), 3.0)
     assert states["empty"].sharding == seed
+
+
+def test_late_tensorstore_callbacks_are_dropped_and_other_unraisables_kept(monkeypatch, capsys):
+    """After a failed save, tensorstore reports writes that end after orbax closed its
+    event loop as unraisable `RuntimeError('Event loop is closed')`: those are dropped,
+    every other unraisable exception still reaches the previous hook."""
+    from shrl_jax import runner
+
+    seen = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda report: seen.append(report.exc_value))
+    runner._install_late_write_filter()
+    runner._install_late_write_filter()  # once per process: a second call adds nothing
+
+    class Raises:
+        def __init__(self, exc):
+            self.exc = exc
+
+        def __del__(self):
+            raise self.exc
+
+    Raises(RuntimeError("Event loop is closed"))
+    Raises(RuntimeError("something else"))
+    Raises(ValueError("Event loop is closed"))
+    assert [f"{type(e).__name__}: {e}" for e in seen] == [
+        "RuntimeError: something else", "ValueError: Event loop is closed"]
