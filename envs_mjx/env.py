@@ -161,6 +161,14 @@ class SafetyEnv(Env):
     def num_constraints(self) -> int:
         return self.task.num_constraints
 
+    def limit_action(self, action: jax.Array) -> jax.Array:
+        """The action as this variant takes it: clipped to the box, or as given where
+        `EnvConfig.clip_action` is false. A policy whose samples leave the box (a
+        Gaussian) is executed through this, so the original car gets its raw sample."""
+        if self.config.clip_action:
+            return jnp.clip(action, -ACTION_BOUND, ACTION_BOUND)
+        return action
+
     def agent_position(self, state: State) -> jax.Array:
         """World xyz of the agent's base centre of mass."""
         return self.agent.kinematics(state.pipeline_state)[0]
@@ -196,9 +204,7 @@ class SafetyEnv(Env):
 
     def step(self, state: State, action: jax.Array, model=None) -> State:
         finite = jnp.all(jnp.isfinite(action))
-        if self.config.clip_action:
-            action = jnp.clip(action, -ACTION_BOUND, ACTION_BOUND)
-        action = jnp.where(finite, action, 0.0)
+        action = jnp.where(finite, self.limit_action(action), 0.0)
         prev = state.pipeline_state
         data = self.physics.step(prev, action, model)
         # A diverged solve must not poison the batch: keep the previous state, count it.

@@ -51,7 +51,6 @@ def collect(out: Path, episodes: int, noise: float, eval_seed: int) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from envs_mjx.env import ACTION_BOUND
     from shrl_jax.registry import get_algo
     from shrl_jax.run_files import read_config
     from shrl_jax.runner import Run
@@ -69,7 +68,7 @@ def collect(out: Path, episodes: int, noise: float, eval_seed: int) -> dict:
             state, pc = carry
             raw, pc = policy.act(pc, state.obs)
             raw = raw + noise * jax.random.normal(k, raw.shape)
-            raw = jnp.clip(raw, -ACTION_BOUND, ACTION_BOUND)
+            raw = env.limit_action(raw)
             executed, _, _ = shield.apply(
                 state.obs[None], state.info["constraints"][None], raw[None]
             )

@@ -7,7 +7,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from envs_mjx.env import ACTION_BOUND
 from shrl_jax.loop import Policy
 
 
@@ -30,7 +29,7 @@ def evaluate(env, policy: Policy, shield, keys: jax.Array, record_qpos: bool = F
             executed, _, safety_m = shield.apply(
                 state.obs[None],
                 state.info["constraints"][None],
-                jnp.clip(raw, -ACTION_BOUND, ACTION_BOUND)[None],
+                env.limit_action(raw)[None],
             )
             nxt = env.step(state, executed[0])
             terms = {

@@ -37,6 +37,10 @@ class TwoActionProbe(Env):
     def backend(self) -> str:
         return "probe"
 
+    def limit_action(self, action: jax.Array) -> jax.Array:
+        """Probes take their actions clipped to the box (`envs_mjx.env.SafetyEnv`)."""
+        return jnp.clip(action, -ACTION_BOUND, ACTION_BOUND)
+
 
 class ProbeEnv(TwoActionProbe):
     def __init__(self, kind: str, episode_length: int = 4, obs_size: int = 3):
@@ -70,7 +74,7 @@ class ProbeEnv(TwoActionProbe):
 
     def step(self, state: State, action: jax.Array) -> State:
         finite = jnp.all(jnp.isfinite(action))
-        action = jnp.where(finite, jnp.clip(action, -ACTION_BOUND, ACTION_BOUND), 0.0)
+        action = jnp.where(finite, self.limit_action(action), 0.0)
         key_obs, key_next = jax.random.split(state.info["probe_key"])
         if self.kind in ONE_STEP_KINDS:
             reward = -jnp.sum((action - jnp.asarray(BANDIT_TARGET)) ** 2)
@@ -139,7 +143,7 @@ class WallProbe(TwoActionProbe):
         return jnp.stack([obs[..., 0] - 1.0, -obs[..., 0] - 1.0], axis=-1)
 
     def step(self, state: State, action: jax.Array) -> State:
-        a = jnp.clip(action[0], -ACTION_BOUND, ACTION_BOUND)
+        a = self.limit_action(action)[0]
         v = state.obs[1] + self.accel * a * self.dt
         obs = jnp.stack([state.obs[0] + v * self.dt, v])
         constraints = self.constraints(obs)

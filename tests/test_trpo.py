@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from jax.flatten_util import ravel_pytree
 
+from shrl_jax import probe_envs
 from shrl_jax.algos import on_policy, trpo
 from shrl_jax.algos.trpo import TRPO, Batch, TRPOConfig
 from shrl_jax.probe_envs import BANDIT_TARGET
@@ -348,6 +349,26 @@ def test_safe_trpo_executes_projected_actions_and_learns_from_raw_ones(safe_band
         policy = _seed(state.agent.policy, seed)
         mean = np.asarray(trainer.algo.dist(policy, obs)[0])
         assert np.all(mean[:, 0] > SAFE_CORNER[0]), mean
+
+
+class _UnclippedBandit(probe_envs.ProbeEnv):
+    """The bandit taking its actions as given, as the original version's car does."""
+
+    def limit_action(self, action):
+        return action
+
+
+def test_an_unclipped_env_executes_the_raw_sample():
+    """The trainer executes the action as the env takes it (`limit_action`): where the
+    env does not clip, a Gaussian sample outside the box reaches it unchanged."""
+    cfg = RunConfig(env="probe_bandit", algo="trpo", seeds=1, num_envs=16, steps=16 * 16,
+                    trpo=TRPOConfig(hidden=(4,), rollout_steps=16))
+    trainer = make_train(cfg, _UnclippedBandit("bandit"))
+    state, _ = jax.jit(trainer.train)(seed_keys(cfg))
+    raw = np.asarray(state.rollout.action)
+    assert np.any(np.abs(raw) > 1.0)  # the initial std 0.61 leaves the box now and then
+    want = -np.sum((raw - np.asarray(BANDIT_TARGET)) ** 2, axis=-1)
+    np.testing.assert_allclose(np.asarray(state.rollout.reward), want, rtol=1e-5, atol=1e-6)
 
 
 def test_no_key_reuse(bandit):

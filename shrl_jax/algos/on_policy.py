@@ -21,7 +21,6 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from envs_mjx.env import ACTION_BOUND
 from envs_mjx.wrappers import wrap_for_training
 from shrl_jax.loop import (
     LoopConfig,
@@ -276,8 +275,9 @@ def minibatch_epochs(loss_fn, tx, params, opt, data, key, epochs: int, minibatch
 
 class GaussianActorCritic:
     """A Gaussian policy with a state-independent log-std over raw (unclipped) actions,
-    and a value net fitted by Adam. The env clips actions to its bounds; the policy's
-    density is over the raw sample, which is what is stored and learnt from."""
+    and a value net fitted by Adam. The env takes the sample as it does any action
+    (`limit_action`: clipped to the box, raw for the original car); the policy's density
+    is over the raw sample, which is what is stored and learnt from."""
 
     def __init__(self, cfg: OnPolicyConfig, obs_size: int, action_size: int):
         self.cfg = cfg
@@ -464,8 +464,8 @@ def make_on_policy_train(
     its log-std first set to `annealed_log_std` of the step's rollout, through
     `with_policy(agent, policy)`, so that the update starts from the policy that
     sampled) in each of a seed's num_envs envs,
-    executes shield.apply(obs, constraints, clip(a)) (the plain clip(a) with a disabled
-    shield), and writes (obs, a, log pi(a), r, done, truncation, final_obs) into row
+    executes shield.apply(obs, constraints, env.limit_action(a)) (that alone with a
+    disabled shield), and writes (obs, a, log pi(a), r, done, truncation, final_obs) into row
     t % rollout_steps of the seed's rollout arrays; on the last row `learn(agent,
     rollout, key)` runs for every seed (a `cond` on the unbatched t, so other steps skip
     it) and reports `update_metrics` (zeros on other steps). The raw a is stored and
@@ -509,10 +509,11 @@ def make_on_policy_train(
                 **policy_of(a), "log_std": jnp.full((act_size,), log_std)}))(agent)
         # ACT: a ~ pi(.|s), the raw sample; its log-prob is what the ratios use.
         action, logp = jax.vmap(ac.sample)(jax.vmap(policy_of)(agent), obs, k_act)
-        # SAFETY LAYER (safe_*): execute a* = shield(clip(a)). Clipping first (the env
-        # clips anyway) makes the correction the shield's change, not the clip's.
+        # SAFETY LAYER (safe_*): execute a* = shield(limit(a)), the action as the env
+        # takes it (clipped to the box, or raw for the original car): the correction is
+        # then the shield's change, not the clip's.
         executed, _, safety_m = shield.apply(
-            obs, s.env.info["constraints"], jnp.clip(action, -ACTION_BOUND, ACTION_BOUND)
+            obs, s.env.info["constraints"], env.limit_action(action)
         )
         nxt = step_envs(venv, s.env, executed)
         # ROLLOUT: row t % rollout_steps of every seed's arrays (t unbatched).
