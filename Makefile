@@ -30,11 +30,11 @@ run: $(STAMP)
 	$(PY) -m experiments.run env=ball_run algo=safe_hiro steps=20000
 
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadfile
 
 # The slow checks include the sweep on a local Ray cluster, so they install the ray extra.
 test-slow: $(RAY_STAMP)
-	$(PY) -m pytest -q -m slow
+	$(PY) -m pytest -q -n 2 --dist loadfile -m slow
 
 # Ray 2.60.0 for `experiments.sweep backend=ray` (optional; backend=local needs none).
 ray: $(RAY_STAMP)

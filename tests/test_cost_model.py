@@ -358,6 +358,7 @@ def test_wide_spawn_covers_the_walls():
         cost_data.collector_for(ENV, PRESET, 64, 100, spawn="x")
 
 
+@pytest.mark.slow  # about 50 s on 2 cores; the pieces are tested apart in test_safety_extensions
 def test_an_ensemble_over_a_horizon_trains_caches_and_reports_its_spread(cache_dir):
     """The extensions through the real pipeline: ball_run's data with each action held
     for 5 steps, two bootstrap members, the cache round trip and the report's spread."""

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import subprocess_xla_flags
+
 ARGS = [
     "env=probe_bandit",
     "seeds=4",
@@ -38,7 +40,7 @@ def _env(devices: int) -> dict:
     env.setdefault(
         "JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".jax_cache")
     )
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = subprocess_xla_flags()
     env["JAX_NUM_CPU_DEVICES"] = str(devices)
     return env
 

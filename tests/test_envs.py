@@ -60,16 +60,28 @@ def _rollout(name, backend):
     return env, jax.device_get(first), jax.device_get(traj), jax.device_get(first2)
 
 
+SLOW_ROLLOUTS = {("car_run", "mjx")}
+"""Compiling the car's MJX rollout takes about 2 minutes on 2 cores (a third of this
+module): its checks run with `make test-slow`; the car's C-backend rollout stays in."""
+
+
+def _grid(pairs):
+    return [pytest.param(p, marks=pytest.mark.slow) if p in SLOW_ROLLOUTS else p
+            for p in pairs]
+
+
 @pytest.fixture(
     scope="module",
-    params=[(n, b) for n in envs_mjx.ENV_NAMES for b in BACKENDS],
+    params=_grid([(n, b) for n in envs_mjx.ENV_NAMES for b in BACKENDS]),
     ids=lambda p: "-".join(p),
 )
 def rollout(request):
     return _rollout(*request.param)
 
 
-@pytest.mark.parametrize("name", envs_mjx.ENV_NAMES)
+@pytest.mark.parametrize("name", [
+    pytest.param(n, marks=pytest.mark.slow) if (n, "mjx") in SLOW_ROLLOUTS else n
+    for n in envs_mjx.ENV_NAMES])
 def test_backends_agree(name):
     """The same model, spawns and actions on MJX and on MuJoCo C: the same first steps (the
     two float32 states then drift apart slowly by rounding)."""

@@ -117,7 +117,8 @@ def test_the_one_step_model_is_right_about_the_next_step(one_step):
     np.testing.assert_allclose(b[:, 0], obs[:, 1] * dt, atol=5e-3)
 
 
-@pytest.mark.parametrize("start,push", STARTS)
+# The second start mirrors the first (the other wall): it runs with `make test-slow`.
+@pytest.mark.parametrize("start,push", [STARTS[0], pytest.param(*STARTS[1], marks=pytest.mark.slow)])
 def test_the_horizon_layer_brakes_in_time_where_the_one_step_layer_cannot(
     one_step, horizon, start, push
 ):
