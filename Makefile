@@ -30,7 +30,7 @@ run: $(STAMP)
 	$(PY) -m experiments.run env=ball_run algo=safe_hiro steps=20000
 
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 --dist loadfile
+	$(PY) -m pytest -q -n 2 --dist loadfile --durations=20
 
 # The slow checks include the sweep on a local Ray cluster, so they install the ray extra.
 test-slow: $(RAY_STAMP)

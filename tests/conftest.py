@@ -6,19 +6,21 @@ import os
 # The probe envs (known values) are valid env= values in the tests and their subprocesses.
 os.environ["SHRL_TEST_ENVS"] = "1"
 
-TEST_XLA_FLAGS = "--xla_backend_optimization_level=0"
-"""The tests' programs run for seconds but compile for tens of seconds: without LLVM's
-optimisations a fresh clone's suite compiles about 30% faster and runs no slower overall.
-What the programs compute is the same; user runs keep the full optimisation. Set here, so
-the tests' subprocesses inherit it (their helpers keep it: `subprocess_xla_flags`)."""
-os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
+SUBPROCESS_XLA_FLAGS = "--xla_backend_optimization_level=0"
+"""The CLI runs the tests start (checkpoints, signals, locks, sweeps) run for seconds but
+compile for tens: without LLVM's optimisations they compile about 30% faster. Their
+checks are about files, signals, locks and runs equal to runs made with the same flags,
+so they all get it (`subprocess_xla_flags`); the tests' own programs, which are held to hand values and to
+the reference's recordings, compile as a user's do (the parity of a chaotic Ball Circle
+episode moves by a few % between the two)."""
 
 
 def subprocess_xla_flags(devices: int = 1) -> str:
-    """XLA_FLAGS for a test's subprocess: the tests' own, and `devices` CPU devices."""
+    """XLA_FLAGS for a test's CLI subprocess, with `devices` CPU devices."""
     if devices > 1:
-        return f"{TEST_XLA_FLAGS} --xla_force_host_platform_device_count={devices}"
-    return TEST_XLA_FLAGS
+        return f"{SUBPROCESS_XLA_FLAGS} --xla_force_host_platform_device_count={devices}"
+    return SUBPROCESS_XLA_FLAGS
+
 
 import experiments  # noqa: F401  isort: skip  sets up JAX (cache, devices) before it starts
 
