@@ -51,6 +51,7 @@ from shrl_jax.registry import (
     validate,
 )
 from shrl_jax.run_lock import LOCK_NAME, RunLock, RunLocked
+from shrl_jax.safety.shield import LAYERS
 
 SIGNED_KEYS = ("safety.threshold",)
 """Options that may be negative (a threshold h < 0 keeps a margin from the wall)."""
@@ -119,12 +120,15 @@ def parse(argv: list[str]) -> tuple[RunConfig, set[str], bool]:
     want_help = any(a in HELP_WORDS for a in argv)
     argv = [a for a in argv if a not in HELP_WORDS]
     values, docs = configs.flatten(RunConfig())
-    choices = {"env": env_names(), "algo": ALGOS, "preset": PRESET_NAMES}
+    choices = {"env": env_names(), "algo": ALGOS, "preset": PRESET_NAMES,
+               "safety.layer": tuple(LAYERS)}
     parsed = parse_overrides(argv, values, docs, choices, signed=SIGNED_KEYS)
     given = {a.partition("=")[0] for a in argv}
     # algo= picks the algorithm's defaults for the env (e.g. TRPO's many envs per
     # seed); the user's own keys win over them.
     defaults = run_defaults(parsed["algo"], parsed["env"], parsed["preset"])
+    # safety.layer= picks a named layer's settings (LAYERS), under the user's own keys too.
+    defaults.update({f"safety.{k}": v for k, v in LAYERS[parsed["safety.layer"]].items()})
     cfg = configs.unflatten(
         RunConfig(),
         {**defaults, **{k: v for k, v in parsed.items() if k in given}},

@@ -546,3 +546,25 @@ def test_a_read_only_folder_is_one_line(small_disk):
     assert proc.returncode == 1
     err = [line for line in proc.stderr.splitlines() if line.strip()]
     assert err == [f"error: Read-only file system ({small_disk / 'run'})"], err
+
+
+def test_the_papers_layer_is_one_key_and_the_users_keys_win():
+    """safety.layer=paper switches off every departure from the paper (project then clip,
+    no drift term, the task's own starts, the full observation); a key given beside it
+    wins; an unknown layer is a one-line error naming the valid ones."""
+    from shrl_jax.safety.shield import SafetyConfig
+
+    ours = run_cli.parse(["algo=safe_hiro", "env=ball_run"])[0].safety
+    paper = run_cli.parse(["algo=safe_hiro", "env=ball_run", "safety.layer=paper"])[0].safety
+    assert (ours.layer, ours.bounds, ours.cost_model.drift, ours.cost_model.spawn,
+            ours.cost_model.drop_invariant) == ("ours", "box", True, "wide", True)
+    assert (paper.layer, paper.bounds, paper.cost_model.drift, paper.cost_model.spawn,
+            paper.cost_model.drop_invariant) == ("paper", "clip", False, "env", False)
+    assert paper == SafetyConfig.named("paper") and ours == SafetyConfig.named("ours")
+    assert (paper.cost_model.ensemble, paper.cost_model.horizon, paper.kappa) == (1, 1, 0.0)
+    mixed = run_cli.parse(["algo=safe_hiro", "safety.layer=paper", "safety.bounds=box"])[0]
+    assert mixed.safety.bounds == "box" and mixed.safety.cost_model.spawn == "env"
+    with pytest.raises(SystemExit, match="unknown safety.layer 'papr'; valid: paper"):
+        run_cli.parse(["algo=safe_hiro", "safety.layer=papr"])
+    with pytest.raises(ValueError, match="safety.layer must be one of ours, paper"):
+        SafetyConfig.named("mine")

@@ -17,7 +17,8 @@ h, so the projection stays exact; `safety/margin` logs it), and a horizon model
 (`safety.cost_model.horizon=10`) makes c + b + g x the largest cost over the next H steps
 with x held, so the layer starts braking while braking is still possible. The default cost model adds a drift term, wide-spawn data and
 leaves Run's x out of its input (`safety.cost_model.drift=false
-safety.cost_model.spawn=env safety.cost_model.drop_invariant=false` is the paper's).
+safety.cost_model.spawn=env safety.cost_model.drop_invariant=false` is the paper's;
+`safety.layer=paper` sets all of it and `safety.bounds=clip`, `LAYERS`).
 Why these defaults differ from the paper: README ("Quick start", "Cost models").
 
 `make_shield(cfg, env)` gives an enabled shield for `safe_*` names (the cost model from
@@ -61,9 +62,39 @@ class SafetyConfig:
     kappa: float = 0.0
     """Margin in ensemble spreads: each constraint's threshold becomes h - kappa sigma
     (needs cost_model.ensemble > 1; 0: the mean model's projection)."""
+    layer: str = "ours"
+    """The named layer these settings start from (LAYERS): ours (the defaults above) or
+    paper (the paper's layer: project then clip, a next-step model without the drift
+    term on the task's own starts and the full observation); keys given beside it win."""
 
+    @classmethod
+    def named(cls, layer: str) -> SafetyConfig:
+        """The settings of the named layer (LAYERS)."""
+        validate_layer(layer)
+        from shrl_jax import configs
+
+        return configs.unflatten(cls(layer=layer), LAYERS[layer])
+
+
+LAYERS: dict[str, dict[str, Any]] = {
+    "ours": {},
+    "paper": {
+        "bounds": "clip",
+        "cost_model.drift": False,
+        "cost_model.spawn": "env",
+        "cost_model.drop_invariant": False,
+    },
+}
+"""Each named layer's departures from SafetyConfig's defaults, as dotted keys under
+`safety.`: the paper's switches every extension of ours off (the ensemble, the horizon
+model and the margin are off in both)."""
 
 BOUNDS = ("box", "clip")
+
+
+def validate_layer(layer: str) -> None:
+    if layer not in LAYERS:
+        raise ValueError(f"safety.layer must be one of {', '.join(LAYERS)}, got {layer!r}")
 
 
 def is_safe(algo: str) -> bool:
@@ -77,6 +108,7 @@ def base_algo(algo: str) -> str:
 
 def validate(cfg: SafetyConfig) -> None:
     """Raises ValueError (one line) for a bad safety config."""
+    validate_layer(cfg.layer)
     if cfg.bounds not in BOUNDS:
         raise ValueError(
             f"safety.bounds must be one of {', '.join(BOUNDS)}, got {cfg.bounds!r}"
