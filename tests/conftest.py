@@ -10,7 +10,9 @@ SUBPROCESS_XLA_FLAGS = "--xla_backend_optimization_level=0"
 """The CLI runs the tests start (checkpoints, signals, locks, sweeps) run for seconds but
 compile for tens: without LLVM's optimisations they compile about 30% faster. Their
 checks are about files, signals, locks and runs equal to runs made with the same flags,
-so they all get it (`subprocess_xla_flags`); the tests' own programs, which are held to hand values and to
+so the sweep's, the evaluation's and the multi-process tests get it
+(`subprocess_xla_flags`; test_run_cli's runs are compared row for row with in-process
+ones, so they do not); the tests' own programs, which are held to hand values and to
 the reference's recordings, compile as a user's do (the parity of a chaotic Ball Circle
 episode moves by a few % between the two)."""
 

@@ -60,9 +60,10 @@ def _rollout(name, backend):
     return env, jax.device_get(first), jax.device_get(traj), jax.device_get(first2)
 
 
-SLOW_ROLLOUTS = {("car_run", "mjx")}
-"""Compiling the car's MJX rollout takes about 2 minutes on 2 cores (a third of this
-module): its checks run with `make test-slow`; the car's C-backend rollout stays in."""
+SLOW_ROLLOUTS = {("car_run", "mjx"), ("ball_circle", "mjx")}
+"""Compiling an MJX rollout takes 1-2 minutes on 2 cores (the car's and Ball Circle's
+were half of this module): their checks run with `make test-slow`; by default MJX is
+checked on Ball Run (the ball), and every task on the C backend."""
 
 
 def _grid(pairs):
@@ -262,8 +263,8 @@ def _parity_cases():
                 if f.stem in KNOWN_MISSES[preset]:
                     marks = (pytest.mark.xfail(reason=KNOWN_MISSES[preset][f.stem], strict=True),)
                 for backend in BACKENDS:
-                    # MJX's replays compile for a minute; test_backends_agree covers MJX by
-                    # default.
+                    # MJX's replays compile for a minute; test_backends_agree covers MJX
+                    # (on Ball Run by default, SLOW_ROLLOUTS).
                     slow = (pytest.mark.slow,) if backend == "mjx" else ()
                     yield pytest.param(preset, task, f, backend, id=f"{preset}-{f.stem}-{backend}",
                                        marks=(*slow, *marks))

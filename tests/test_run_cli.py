@@ -19,7 +19,6 @@ import numpy as np
 import pytest
 
 from experiments import run as run_cli
-from tests.conftest import subprocess_xla_flags
 
 ARGS = [
     "env=probe_bandit",
@@ -42,7 +41,10 @@ def _env(devices: int = 1) -> dict:
         "JAX_COMPILATION_CACHE_DIR",
         str(Path(__file__).resolve().parents[1] / ".jax_cache"),
     )
-    env["XLA_FLAGS"] = subprocess_xla_flags(devices)
+    # Optimised as in-process runs are: tests here compare the two row for row.
+    env.pop("XLA_FLAGS", None)
+    if devices > 1:
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
     return env
 
 
