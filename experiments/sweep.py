@@ -222,29 +222,15 @@ them where a cell's run directory is absent (a clone of the committed results)."
 TRAIN_KEYS = ("seed", "chunk", "env_steps")
 
 
-def _read_table(path: Path, columns=None) -> dict[str, np.ndarray]:
-    """The columns of a CSV (plain, or gzip'd when the name ends .gz) as float arrays:
-    every column with columns=None (`run_files.read_metrics` on either kind of file)."""
-    import csv
-    import gzip
-
-    opener = gzip.open if path.name.endswith(".gz") else open
-    with opener(path, "rt", newline="") as f:
-        reader = csv.DictReader(f)
-        rows = list(reader)
-        names = (reader.fieldnames or []) if columns is None else columns
-    return {c: np.array([float(r[c]) for r in rows]) for c in names}
-
-
 def load_cell(path: Path) -> dict | None:
     """A cell's per-seed episode series and final figures, from its run directory (None
     if not run)."""
-    from shrl_jax.run_files import CSV_COLUMNS
+    from shrl_jax.run_files import read_metrics
 
     if not (path / "metrics.csv").exists():
         return None
     summary = json.loads((path / "summary.json").read_text()) if is_done(path) else {}
-    return _cell(_read_table(path / "metrics.csv", CSV_COLUMNS),
+    return _cell(read_metrics(path / "metrics.csv"),
                  _shield_figures(path / "train_metrics.csv"), summary)
 
 
@@ -258,13 +244,13 @@ def raw_paths(out: Path, env: str, algo: str) -> dict[str, Path]:
 
 def load_raw_cell(out: Path, env: str, algo: str) -> dict | None:
     """A cell as load_cell reads it, from the sweep folder's raw files (None if absent)."""
-    from shrl_jax.run_files import CSV_COLUMNS
+    from shrl_jax.run_files import read_metrics
 
     paths = raw_paths(out, env, algo)
     if not paths["metrics"].exists():
         return None
     meta = json.loads(paths["meta"].read_text()) if paths["meta"].exists() else {}
-    return _cell(_read_table(paths["metrics"], CSV_COLUMNS),
+    return _cell(read_metrics(paths["metrics"]),
                  _shield_figures(paths["train"]), meta.get("summary") or {})
 
 
@@ -280,21 +266,16 @@ def _gzip_bytes(data: bytes) -> bytes:
     return buf.getvalue()
 
 
-def _write_bytes(path: Path, data: bytes) -> None:
-    """atomic_write for bytes: a reader never sees half a raw file."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def write_raw(path: Path, out: Path, env: str, algo: str) -> None:
     """Copies a cell's run directory's data into the sweep folder's raw files (RAW)."""
     import csv
     import io
 
+    from shrl_jax.run_files import atomic_write
+
     paths = raw_paths(out, env, algo)
     paths["metrics"].parent.mkdir(parents=True, exist_ok=True)
-    _write_bytes(paths["metrics"], _gzip_bytes((path / "metrics.csv").read_bytes()))
+    atomic_write(paths["metrics"], _gzip_bytes((path / "metrics.csv").read_bytes()))
     train = path / "train_metrics.csv"
     if train.exists():
         with train.open(newline="") as f:
@@ -307,10 +288,10 @@ def write_raw(path: Path, out: Path, env: str, algo: str) -> None:
             writer = csv.writer(text, lineterminator="\n")
             writer.writerow(cols)
             writer.writerows([r[c] for c in cols] for r in rows)
-            _write_bytes(paths["train"], _gzip_bytes(text.getvalue().encode()))
+            atomic_write(paths["train"], _gzip_bytes(text.getvalue().encode()))
     meta = {name: json.loads((path / f"{name}.json").read_text())
             for name in ("summary", "config") if (path / f"{name}.json").exists()}
-    _write_bytes(paths["meta"], (json.dumps(meta, indent=2) + "\n").encode())
+    atomic_write(paths["meta"], json.dumps(meta, indent=2) + "\n")
 
 
 def report_cells(out: Path, envs, algos) -> dict:
@@ -395,9 +376,11 @@ def _shield_figures(path: Path) -> dict[int, dict]:
     """Per seed, the mean of SHIELD_FIGURES over its last tenth of logged chunks; {} for a
     cell without a shield (every row zero) or without the file (train_metrics.csv, or
     its raw copy)."""
+    from shrl_jax.run_files import read_metrics
+
     if not path.exists():
         return {}
-    m = _read_table(path)
+    m = read_metrics(path, columns=None)
     if "safety/intervened" not in m or not np.any(m["safety/intervened"]):
         return {}
     out = {}

@@ -5,6 +5,7 @@ half-written file would look complete."""
 from __future__ import annotations
 
 import csv
+import gzip
 import json
 import math
 import os
@@ -68,9 +69,13 @@ def episode_rows(
     return rows
 
 
-def atomic_write(path: Path, text: str) -> None:
+def atomic_write(path: Path, data: str | bytes) -> None:
+    """Writes text or bytes so that a reader sees the old file or the new, never half."""
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
+    if isinstance(data, bytes):
+        tmp.write_bytes(data)
+    else:
+        tmp.write_text(data)
     os.replace(tmp, path)
 
 
@@ -138,8 +143,11 @@ def diagnostic_rows(
 
 def read_metrics(path: Path, columns=CSV_COLUMNS) -> dict[str, np.ndarray]:
     """The columns of a metrics CSV as float arrays: metrics.csv's by default, every
-    column of the file (train_metrics.csv's diagnostics) with columns=None."""
-    with Path(path).open() as f:
+    column of the file (train_metrics.csv's diagnostics) with columns=None. A name
+    ending .gz is read through gzip (a sweep's raw copies)."""
+    path = Path(path)
+    opener = gzip.open if path.name.endswith(".gz") else open
+    with opener(path, "rt", newline="") as f:
         reader = csv.DictReader(f)
         rows = list(reader)
         names = (reader.fieldnames or []) if columns is None else columns

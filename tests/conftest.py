@@ -7,21 +7,14 @@ import os
 os.environ["SHRL_TEST_ENVS"] = "1"
 
 SUBPROCESS_XLA_FLAGS = "--xla_backend_optimization_level=0"
-"""The CLI runs the tests start (checkpoints, signals, locks, sweeps) run for seconds but
-compile for tens: without LLVM's optimisations they compile about 30% faster. Their
-checks are about files, signals, locks and runs equal to runs made with the same flags,
-so the sweep's, the evaluation's and the multi-process tests get it
-(`subprocess_xla_flags`; test_run_cli's runs are compared row for row with in-process
-ones, so they do not); the tests' own programs, which are held to hand values and to
-the reference's recordings, compile as a user's do (the parity of a chaotic Ball Circle
-episode moves by a few % between the two)."""
-
-
-def subprocess_xla_flags(devices: int = 1) -> str:
-    """XLA_FLAGS for a test's CLI subprocess, with `devices` CPU devices."""
-    if devices > 1:
-        return f"{SUBPROCESS_XLA_FLAGS} --xla_force_host_platform_device_count={devices}"
-    return SUBPROCESS_XLA_FLAGS
+"""XLA_FLAGS of the CLI runs some tests start. Those runs (sweeps, evaluations, several
+processes) run for seconds but compile for tens: without LLVM's optimisations they compile
+about 30% faster. Their checks are about files, signals, locks and runs equal to runs made
+with the same flags, so the sweep's, the evaluation's and the multi-process tests set it
+(test_run_cli's runs are compared row for row with in-process ones, so they do not); the
+tests' own programs, which are held to hand values and to the reference's recordings,
+compile as a user's do (the parity of a chaotic Ball Circle episode moves by a few %
+between the two)."""
 
 
 import experiments  # noqa: F401  isort: skip  sets up JAX (cache, devices) before it starts

@@ -66,23 +66,21 @@ were half of this module): their checks run with `make test-slow`; by default MJ
 checked on Ball Run (the ball), and every task on the C backend."""
 
 
-def _grid(pairs):
-    return [pytest.param(p, marks=pytest.mark.slow) if p in SLOW_ROLLOUTS else p
-            for p in pairs]
+def _slow_if_compiles(value, rollout: tuple[str, str]):
+    """`value` as a parameter, behind the slow marker where it needs a SLOW_ROLLOUTS one."""
+    return pytest.param(value, marks=pytest.mark.slow) if rollout in SLOW_ROLLOUTS else value
 
 
 @pytest.fixture(
     scope="module",
-    params=_grid([(n, b) for n in envs_mjx.ENV_NAMES for b in BACKENDS]),
+    params=[_slow_if_compiles((n, b), (n, b)) for n in envs_mjx.ENV_NAMES for b in BACKENDS],
     ids=lambda p: "-".join(p),
 )
 def rollout(request):
     return _rollout(*request.param)
 
 
-@pytest.mark.parametrize("name", [
-    pytest.param(n, marks=pytest.mark.slow) if (n, "mjx") in SLOW_ROLLOUTS else n
-    for n in envs_mjx.ENV_NAMES])
+@pytest.mark.parametrize("name", [_slow_if_compiles(n, (n, "mjx")) for n in envs_mjx.ENV_NAMES])
 def test_backends_agree(name):
     """The same model, spawns and actions on MJX and on MuJoCo C: the same first steps (the
     two float32 states then drift apart slowly by rounding)."""

@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 
 from envs_mjx.env import ACTION_BOUND
+from shrl_jax import configs
 from shrl_jax.safety import projection as safety_layer
 from shrl_jax.safety.cost_model import CostModel, CostModelConfig
 
@@ -71,8 +72,6 @@ class SafetyConfig:
     def named(cls, layer: str) -> SafetyConfig:
         """The settings of the named layer (LAYERS)."""
         validate_layer(layer)
-        from shrl_jax import configs
-
         return configs.unflatten(cls(layer=layer), LAYERS[layer])
 
 
