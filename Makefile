@@ -7,12 +7,13 @@ REF_STAMP := $(VENV)/.installed-reference
 PEERS_STAMP := $(VENV)/.installed-peers
 RAY_STAMP := $(VENV)/.installed-ray
 WANDB_STAMP := $(VENV)/.installed-wandb
+DOCS_STAMP := $(VENV)/.installed-docs
 FSRL_VENV := .venv-fsrl
 FSRL_STAMP := $(FSRL_VENV)/.installed
-# Compiled XLA programs are cached across runs and test sessions (see README, "Speed").
+# Compiled XLA programs are cached across runs and test sessions (see docs/speed.md).
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.jax_cache
 
-.PHONY: setup ray wandb run test test-slow bench peers peers-fsrl reference record-reference clean
+.PHONY: setup ray wandb docs run test test-slow bench peers peers-fsrl reference record-reference clean
 
 setup: $(STAMP)
 
@@ -49,6 +50,14 @@ wandb: $(WANDB_STAMP)
 $(WANDB_STAMP): $(STAMP)
 	$(PY) -m pip install -q -e '.[test,gym,video,wandb]'
 	touch $(WANDB_STAMP)
+
+# The docs site into site/ (MkDocs, Material, mkdocstrings: the docs extra); warnings are errors.
+docs: $(DOCS_STAMP)
+	$(VENV)/bin/mkdocs build --strict --site-dir site
+
+$(DOCS_STAMP): $(STAMP)
+	$(PY) -m pip install -q -e '.[test,gym,video,docs]'
+	touch $(DOCS_STAMP)
 
 # The real pybullet benchmark, only for recording reference data and measuring peers.
 # bullet-safety-gym 1.4.0 without its deps: it pins gymnasium~=0.28.1 but runs under the
