@@ -102,4 +102,4 @@ bench: $(PEERS_STAMP) $(FSRL_STAMP)
 	$(PY) -m experiments.bench all
 
 clean:
-	rm -rf $(VENV) $(FSRL_VENV) .jax_cache *.egg-info
+	rm -rf $(VENV) $(FSRL_VENV) .jax_cache *.egg-info site
