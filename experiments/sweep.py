@@ -171,7 +171,9 @@ def run_cells_locally(jobs: list[tuple], opts: dict, log=print) -> dict:
     timings = {}
     running: dict[str, tuple] = {}
     with forward_signals(lambda: [r[0] for r in running.values()]) as stopped:
-        while jobs or running:
+        # Once a signal stopped the sweep, the cells not yet started stay unstarted: the
+        # loop ends when the running ones have checkpointed and exited.
+        while (jobs and not stopped) or running:
             while jobs and free and not stopped:
                 name, words, path, log_path = jobs.pop(0)
                 lock = RunLock(path)

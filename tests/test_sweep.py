@@ -203,6 +203,38 @@ def test_a_ray_address_that_is_bad_or_silent_is_one_line(tmp_path):
 # dashboard off), as `backend=ray` does without address=.
 
 
+@pytest.mark.timeout(600)
+def test_a_signal_stops_the_sweep_with_cells_still_queued(tmp_path):
+    """SIGTERM while the first of two queued cells runs: the cell checkpoints and stops,
+    the second never starts, and the sweep exits with the preemption code (it used to
+    wait forever on the queued cell)."""
+    from shrl_jax.preemption import PREEMPTED_EXIT_CODE
+
+    out = tmp_path / "sw"
+    args = [*KILLED[:2], "envs=probe_bandit,probe_constant", *KILLED[2:], f"out={out}",
+            "workers=1"]
+    args.remove("envs=probe_bandit")
+    proc = subprocess.Popen([sys.executable, "-m", "experiments.sweep", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=_env())
+    log = out / "probe_bandit__td3.log"
+    try:
+        deadline = time.time() + 400
+        while "env steps/s" not in (log.read_text() if log.exists() else ""):
+            assert proc.poll() is None and time.time() < deadline, "the cell never got going"
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGTERM)
+        stdout, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == PREEMPTED_EXIT_CODE, stdout
+    assert "stopped (resumable) probe_bandit td3" in stdout
+    assert "start probe_constant" not in stdout
+    assert not (out / "probe_constant__td3").exists()
+    assert "checkpoint saved" in log.read_text()
+
+
 def _rows(path: Path) -> list[dict]:
     with (path / "metrics.csv").open() as f:
         return [{k: v for k, v in r.items() if k != "wall_time_s"} for r in csv.DictReader(f)]
