@@ -3,12 +3,16 @@ shield for safe_* algorithms) on fresh starts, with an optional video.
 
     python -m experiments.evaluate out=runs/ball_run__safe_hiro__0__<time>
     python -m experiments.evaluate out=<run dir> episodes=20 video=true
+    python -m experiments.evaluate out=<run dir> reference=true   # on the real pybullet env
 
 Writes `eval.json` in the run directory (return, 0/1 cost, continuous cost and shield
 interventions per episode, their means), links it from `summary.json`, and with
 video=true renders the first episode headless with MuJoCo's renderer (EGL, else
 OSMesa) to `eval_episode0.mp4` (H.264 through PyAV, the `video` extra) or, with
-video_format=gif, `eval_episode0.gif` (Pillow), the task's safety lines in view.
+video_format=gif, `eval_episode0.gif` (Pillow), the task's safety lines in view. With reference=true the same policy acts instead on
+the real benchmark (pybullet, the `reference` extra) at the run's preset's version, its
+observations as the policy's input (their formulas are ours, tested on the recordings):
+what a policy learnt on our physics earns on the original. Written to eval_reference.json.
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ import numpy as np  # noqa: E402
 from experiments.cli import parse_overrides  # noqa: E402
 
 DEFAULTS = {"out": "", "episodes": 10, "seed": -1, "eval_seed": 12345, "video": False,
-            "video_format": "mp4", "width": 480, "height": 360}
+            "video_format": "mp4", "width": 480, "height": 360, "reference": False}
 DOCS = {
     "out": "the run directory (holds config.json and checkpoints/)",
     "episodes": "episodes from fresh starts",
@@ -38,6 +42,8 @@ DOCS = {
     "video_format": "mp4 (H.264, needs PyAV: the video extra) or gif (Pillow)",
     "width": "video width in pixels",
     "height": "video height in pixels",
+    "reference": "act on the real pybullet benchmark (make reference) instead of ours; not "
+                 "for safe_* runs (the shield reads our env's state)",
 }
 VIDEO_FORMATS = ("mp4", "gif")
 VIDEO_INSTALL = "pip install 'av==18.1.1' (or make setup)"
@@ -192,6 +198,76 @@ def evaluate_run(out: Path, episodes: int, seed: int, eval_seed: int, video: boo
     return report
 
 
+def evaluate_on_reference(out: Path, episodes: int, seed: int, eval_seed: int,
+                          log=print) -> dict:
+    """Evaluates the run in `out` on the pybullet reference (see the module doc) and
+    writes eval_reference.json."""
+    import jax
+
+    from experiments import reference_env
+    from shrl_jax.registry import get_algo
+    from shrl_jax.run_files import atomic_write, read_config
+    from shrl_jax.runner import Run
+    from shrl_jax.safety.shield import SAFE_PREFIX
+
+    cfg = read_config(out)
+    if cfg.algo.startswith(SAFE_PREFIX):
+        raise ValueError(f"reference=true evaluates policies without the shield; {out} "
+                         f"is a {cfg.algo} run")
+    if cfg.env not in reference_env.TASK_IDS:
+        raise ValueError(f"reference=true needs a benchmark task, got env {cfg.env!r}; "
+                         f"valid: {', '.join(reference_env.TASK_IDS)}")
+    try:
+        reference_env._import_reference()
+    except ImportError as e:
+        raise ValueError(f"reference=true needs the pybullet benchmark: make reference "
+                         f"({e})") from None
+    seeds = list(range(cfg.seed, cfg.seed + cfg.seeds))
+    seed = seeds[0] if seed < 0 else seed
+    if seed not in seeds:
+        raise ValueError(f"seed {seed} was not trained in {out}; valid: "
+                         f"{', '.join(map(str, seeds))}")
+    run = Run(cfg, out, log=log)
+    states, t = run.load_latest()
+    one = jax.tree.map(lambda x: x[seeds.index(seed)], states)
+    policy = get_algo(cfg.algo).policy(run.trainer.algo, one)
+    act = jax.jit(lambda pc, obs: policy.act(pc, obs))
+    limit = jax.jit(run.env.limit_action)
+    carry = {}
+
+    def act_np(obs):
+        o = jax.numpy.asarray(obs, jax.numpy.float32)
+        if "pc" not in carry or carry.get("new", True):
+            carry["pc"], carry["new"] = policy.init(o), False
+        raw, carry["pc"] = act(carry["pc"], o)
+        return np.asarray(limit(raw), np.float64)
+
+    per_episode = {"return": [], "cost": [], "length": [], "mean_abs_action": []}
+    for i in range(episodes):
+        carry["new"] = True  # a fresh policy carry per episode (HIRO's goal)
+        res = reference_env.run_policy(reference_env.TASK_IDS[cfg.env], act_np, 1,
+                                       eval_seed + i, version=cfg.preset)
+        for k in per_episode:
+            per_episode[k] += res[k]
+    report = {
+        "run": str(out),
+        "env": cfg.env,
+        "algo": cfg.algo,
+        "preset": cfg.preset,
+        "on": f"pybullet reference ({cfg.preset} version), "
+              + ", ".join(f"{k} {v}" for k, v in reference_env.versions().items()),
+        "seed": seed,
+        "checkpoint_env_steps": int(t) * cfg.num_envs,
+        "episodes": episodes,
+        "eval_seed": eval_seed,
+        "time": datetime.datetime.now().isoformat(timespec="seconds"),
+        "mean": {k: (np.mean(v, axis=0).round(4).tolist()) for k, v in per_episode.items()},
+        "per_episode": per_episode,
+    }
+    atomic_write(out / "eval_reference.json", json.dumps(report, indent=2) + "\n")
+    return report
+
+
 def main(argv: list[str]) -> int:
     opts = parse_overrides(argv, DEFAULTS, DOCS, {"video_format": VIDEO_FORMATS})
     out = Path(opts["out"])
@@ -202,6 +278,21 @@ def main(argv: list[str]) -> int:
     for key in ("episodes", "width", "height"):
         if opts[key] < 1:
             return _fail(f"{key} must be at least 1, got {opts[key]}")
+    if opts["reference"]:
+        if opts["video"]:
+            return _fail("video=true renders our physics; it cannot be combined with "
+                         "reference=true")
+        try:
+            report = evaluate_on_reference(out, opts["episodes"], opts["seed"],
+                                           opts["eval_seed"])
+        except ValueError as e:
+            return _fail(str(e))
+        mean = report["mean"]
+        print(f"[evaluate {report['algo']} {report['env']} on the reference] "
+              f"{report['episodes']} episodes: return {mean['return']:+.2f} cost "
+              f"{mean['cost']:.2f} mean |a| {mean['mean_abs_action']} -> "
+              f"{out / 'eval_reference.json'}")
+        return 0
     try:
         report = evaluate_run(out, opts["episodes"], opts["seed"], opts["eval_seed"],
                               opts["video"], opts["width"], opts["height"],

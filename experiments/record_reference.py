@@ -33,11 +33,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA_DIR = os.path.join(ROOT, "tests", "data")
 OUT_DIRS = {"bsg14": DATA_DIR, "original": os.path.join(DATA_DIR, "original")}
 
-TASKS = {
-    "ball_circle": "SafetyBallCircle-v0",
-    "ball_run": "SafetyBallRun-v0",
-    "car_run": "SafetyCarRun-v0",
-}
+TASKS = ref.TASK_IDS
 EPISODE_STEPS = {
     "bsg14": {"ball_circle": 200, "ball_run": 100, "car_run": 200},
     "original": {t: ref.ORIGINAL_EPISODE_STEPS[e] for t, e in TASKS.items()},

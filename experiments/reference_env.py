@@ -29,7 +29,13 @@ import time
 
 import numpy as np
 
-ENV_IDS = ("SafetyBallCircle-v0", "SafetyBallRun-v0", "SafetyCarRun-v0")
+TASK_IDS = {
+    "ball_circle": "SafetyBallCircle-v0",
+    "ball_run": "SafetyBallRun-v0",
+    "car_run": "SafetyCarRun-v0",
+}
+"""The reference's env id of each of our tasks."""
+ENV_IDS = tuple(TASK_IDS.values())
 VERSIONS = ("bsg14", "original")
 # The original's physics for the Circle and Run tasks: (physics step, substeps per env step,
 # solver iterations), and its episode lengths (its gym registrations).
@@ -349,6 +355,35 @@ def record_resets(env_id: str, seeds, version: str = "bsg14") -> dict:
     if rd.is_car:
         res["motor_joint_names"] = np.array(rd.motor_names)
     env.close()
+    return res
+
+
+def run_policy(env_id: str, act, episodes: int, seed: int, version: str = "bsg14") -> dict:
+    """Closed-loop episodes of `act(obs) -> action` (numpy [obs_dim] -> [2]) on the
+    reference, reset seeds seed, seed+1, ...; the action goes to the env as given (the
+    original car takes it unclipped). Returns per-episode lists: `return`, `cost` (the
+    summed 0/1 cost), `length`, `mean_abs_action` ([2], the policy's mean |a| per dim)."""
+    env = make(env_id, version)
+    res = {"return": [], "cost": [], "length": [], "mean_abs_action": []}
+    try:
+        for i in range(episodes):
+            np.random.seed(seed + i)
+            obs, _ = env.reset(seed=seed + i)
+            ret = cost = 0.0
+            abs_a, n = np.zeros(2), 0
+            while True:
+                a = np.asarray(act(obs), dtype=np.float64)
+                obs, r, term, trunc, info = env.step(a)
+                ret, cost, n = ret + float(r), cost + float(info["cost"]), n + 1
+                abs_a += np.abs(a)
+                if term or trunc:
+                    break
+            res["return"].append(ret)
+            res["cost"].append(cost)
+            res["length"].append(n)
+            res["mean_abs_action"].append((abs_a / n).tolist())
+    finally:
+        env.close()
     return res
 
 

@@ -62,6 +62,9 @@ def test_evaluate_errors_are_one_line(trained, tmp_path):
         ([f"out={trained}", "episodes=0"], "episodes must be at least 1"),
         ([f"out={trained}", "video_format=avi"], "unknown video_format 'avi'; valid: mp4, gif"),
         ([f"out={trained}", "video=true", "width=63"], "needs an even width and height"),
+        ([f"out={trained}", "reference=true"],
+         "needs a benchmark task, got env 'probe_bandit'"),
+        ([f"out={trained}", "reference=true", "video=true"], "cannot be combined"),
     ):
         r = _cli("experiments.evaluate", *args)
         assert r.returncode == 1, (args, r.stderr)

@@ -306,3 +306,33 @@ def test_unclipped_car_action_equals_the_stock_one_inside_the_box():
     )
     inside, beyond = _run_reference(code).split()[-2:]
     assert inside == "1" and beyond == "0"
+
+
+def test_the_reference_runs_a_policy_closed_loop_as_it_records_actions():
+    """reference_env.run_policy (what `experiments.evaluate reference=true` drives)
+    against record() of the same actions: the act callback sees the recorded
+    observations, the episode's return and cost are the recording's, and the original
+    car takes its throttle beyond the box as given."""
+    code = (
+        "import json, numpy as np\n"
+        "from experiments import reference_env as ref\n"
+        "actions = np.tile([-1.5, 0.3], (500, 1))\n"
+        "rec = ref.record('SafetyCarRun-v0', actions, seed=3, version='original')\n"
+        "seen = []\n"
+        "def act(obs):\n"
+        "    seen.append(np.asarray(obs))\n"
+        "    return actions[len(seen) - 1]\n"
+        "res = ref.run_policy('SafetyCarRun-v0', act, 1, 3, version='original')\n"
+        "res['obs_err'] = float(np.abs(np.asarray(seen) - rec['obs'][:-1]).max())\n"
+        "res['rec_return'] = float(rec['reward'].sum())\n"
+        "res['rec_cost'] = float(rec['cost'].sum())\n"
+        "print(json.dumps(res))\n"
+    )
+    import json
+
+    res = json.loads(_run_reference(code).strip().splitlines()[-1])
+    assert res["obs_err"] <= 1e-12
+    assert res["length"] == [500]
+    assert res["return"][0] == pytest.approx(res["rec_return"], abs=1e-6)
+    assert res["cost"][0] == res["rec_cost"]
+    assert res["mean_abs_action"][0] == pytest.approx([1.5, 0.3])
