@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 
-# First: linear algebra that cannot wedge XLA's CPU thread pool (README, "Hangs"), then
+# First: linear algebra that cannot wedge XLA's CPU thread pool (docs/hangs.md), then
 # mujoco.mjx before brax or anything else imports it and prints the warp noise.
 from envs_mjx import _runtime  # noqa: F401  isort: skip
 from envs_mjx._mjx import mjx  # noqa: F401  isort: skip

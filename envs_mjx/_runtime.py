@@ -4,7 +4,7 @@ jaxlib 0.10's LAPACK kernels (Cholesky, triangular solve, LU, ...) split a batch
 intra-op thread pool and block a pool thread until the pieces finish. When every pool thread
 is inside such a kernel at once, nobody runs the pieces: the process hangs with all threads
 idle. MJX's Newton solver and dense mass matrix factor with `cho_factor` on every step, so a
-vmapped MJX step hits this on any machine with more than one core (README, "Hangs").
+vmapped MJX step hits this on any machine with more than one core (docs/hangs.md).
 
 `use_native_linalg()` lowers Cholesky, triangular solve and LU on CPU without LAPACK: small
 matrices (the physics' n <= 32) as unrolled column loops of batched vector ops, larger ones as

@@ -144,7 +144,7 @@ class CarAgent:
     #: drive_torque, u the throttle, w the wheel's spin (so it drives toward drive_gain /
     #: drive_kv rad/s per throttle unit). Effective values, calibrated against the
     #: reference's trajectories per benchmark version (its differentials are not rebuilt);
-    #: these defaults are car.xml's (the bsg14 calibration, README "Fidelity").
+    #: these defaults are car.xml's (the bsg14 calibration, docs/fidelity.md).
     drive_gain: float = 3.6
     drive_kv: float = 0.15
     drive_torque: float = 2.5

@@ -29,7 +29,7 @@ XML_DIR = Path(__file__).parent / "xmls"
 ORIGINAL_CAR = CarAgent(drive_gain=4.875, drive_kv=0.15, drive_torque=2.5, front_friction=0.95,
                         rear_friction=0.63, differential=True)
 """The car calibrated on the original version's recordings (tests/data/original): open
-differentials and a faster drive (README, "Fidelity")."""
+differentials and a faster drive (docs/fidelity.md)."""
 ACTION_BOUND = 1.0
 """Every task's actions lie in [-ACTION_BOUND, ACTION_BOUND]^A (the reference's box, the
 policies' action space); a step clips to it (except where `EnvConfig.clip_action` is false),
@@ -53,7 +53,7 @@ class EnvConfig:
     """The agent with this variant's calibration; None: the task's default (envs_mjx.env.TASKS)."""
 
 
-# The two published versions of the benchmark (see README, "Presets"). The original's car
+# The two published versions of the benchmark (docs/environments.md, "Names and presets"). The original's car
 # takes its actions unclipped and is calibrated on the original's 1/240 s physics.
 PRESETS: dict[str, dict[str, EnvConfig]] = {
     "original": {

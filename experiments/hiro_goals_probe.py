@@ -13,7 +13,7 @@ observation dims (Run: 0.1 x) are shifted by 1.0 (10 m), which the return does n
 depend on; and (unless evaluate=false) the evaluated
 return and continuous cost of the deterministic policy, of the policy with its goal
 turned straight ahead (same norm, y = 0) and of constant goals (the same goal at every
-decision). Prints; writes nothing. README, "HIRO's defaults", quotes its figures.
+decision). Prints; writes nothing. docs/results.md, "HIRO's defaults", quotes its figures.
 """
 
 from __future__ import annotations

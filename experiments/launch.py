@@ -4,7 +4,7 @@
                                  [retries=N retry_append=resume=true] -- CMD ...
 
 Nothing needs it: runs, tests, sweeps and benchmarks use every core and do not wedge
-(README, "Hangs"). It is for long jobs on shared machines. `timeout=` turns a stall into
+(docs/hangs.md). It is for long jobs on shared machines. `timeout=` turns a stall into
 a failure (exit 124); with `retries=N`, a command that ends with the watchdog's hang exit
 code (75, shrl_jax/watchdog.py) is started again, at most N times, with the
 `retry_append` words added (for a run: `resume=true`, so it continues from its last

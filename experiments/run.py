@@ -17,8 +17,8 @@ chunk and exit with status 79 (`shrl_jax.preemption`); a full disk, an unwritabl
 or a checkpoint that cannot be read end it with a one-line error, resumable.
 
 One run over several processes (hosts), its seeds split over all their devices: the same
-command on each host, with `jax.distributed`'s three settings (README, "More than one
-machine"):
+command on each host, with `jax.distributed`'s three settings (docs/cluster.md, "One run
+over several processes"):
 
     python -m experiments.run seeds=8 ... coordinator=HOST0:PORT num_processes=2 process_id=0
     python -m experiments.run seeds=8 ... coordinator=HOST0:PORT num_processes=2 process_id=1

@@ -35,7 +35,7 @@ CONSTRAINED = ("trpo_lag", "ppo_lag", "cpo")
 # length (~2,000 episodes of 500 steps).
 _HIRO_BALL = {"steps": 150_000, "num_envs": 1, "hiro.goal_range": 0.3}
 # Ball Run: goals as radius (up to 6 m) and angle, the high level's exploration noise
-# 0.1 of its half-range (HIRO's meta noise over its goal range); README, "HIRO's
+# 0.1 of its half-range (HIRO's meta noise over its goal range); docs/results.md, "HIRO's
 # defaults", has the measurements (the box's corner drew the goals sideways).
 _HIRO_BALL_RUN = {
     **_HIRO_BALL,

@@ -193,7 +193,7 @@ def test_brax_wrappers_unchanged():
     assert np.asarray(state.info["episode_metrics"]["cost_continuous"]).shape == (2,)
 
 
-# The original preset's misses, measured on the MuJoCo C backend (README, "Fidelity"). The
+# The original preset's misses, measured on the MuJoCo C backend (docs/fidelity.md). The
 # ball's are single wall-hit draws, as bsg14's; the car's are turns and jitter where our
 # simplified drive train (sphere tyres on pyramidal cones, an open differential per axle)
 # grips and slips differently from the reference's meshes and gear constraints.

@@ -27,7 +27,7 @@ def test_bsg14_goal_range_is_the_originals_times_the_window_time_ratio(algo):
         got = run_defaults(algo, task, "bsg14")["hiro.goal_range"]
         assert got == pytest.approx(ORIGINAL_RANGES[task] * ratio, rel=1e-9)
         assert params.goal_range_scale(task, "bsg14") == pytest.approx(ratio, rel=1e-9)
-    # the figures the README quotes: windows of 1.0 s against 1/6 s on Circle, 1/3 s on Run
+    # the figures docs/results.md quotes: windows of 1.0 s against 1/6 s on Circle, 1/3 s on Run
     assert run_defaults(algo, "ball_circle", "bsg14")["hiro.goal_range"] == 1.8
     assert run_defaults(algo, "ball_run", "bsg14")["hiro.goal_range"] == 1.2
     assert run_defaults(algo, "car_run", "bsg14")["hiro.goal_range"] == 0.2

@@ -56,7 +56,7 @@ class CPOConfig(trpo.TRPOConfig, CostConfig):
     max_kl: float = 0.001
     """The trust region, a tenth of TRPO's: the top of the safety benchmark's CPO grid
     (1e-4 to 1e-3). With TRPO's 0.01, a step moves the cost rate further than its
-    linearisation predicts and the episode cost settles above the limit (README,
+    linearisation predicts and the episode cost settles above the limit (docs/results.md,
     "Safe-RL baselines")."""
 
 

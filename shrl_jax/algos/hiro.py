@@ -30,7 +30,7 @@ Updates: `hiro.low.updates_per_step` low updates every trainer step and
 count (`train/updates_low`, `train/updates_high`: 1 on steps it updated), over whose
 steps the diagnostics average its `*_low` / `*_high` metrics (`loop.update_count_key`).
 Replay buffers are capped at what the run can fill (`low_capacity`, `high_capacity`). The goal ranges and the defaults'
-measurements: README ("HIRO's defaults").
+measurements: docs/results.md ("HIRO's defaults").
 """
 
 from __future__ import annotations
@@ -103,7 +103,7 @@ class HIROConfig:
     goal_shape: str = "box"
     """The goal set: "box" (|g_i| <= goal_range, the high level's tanh actions scaled),
     "disc" or "polar" (||g|| <= goal_range, from a unit-box action stretched radially
-    or read as radius and angle: `hiro_goals.goal_from_action`); README, "HIRO's
+    or read as radius and angle: `hiro_goals.goal_from_action`); docs/results.md, "HIRO's
     defaults"."""
     high_reward_scale: float = 0.1
     """Scale of the high level's window reward sum (HIRO's code: 0.1)."""
@@ -124,7 +124,7 @@ class HIROConfig:
     dims (`envs_mjx.tasks.INVARIANT_OBS`: Run's 0.1 x along the corridor, none on
     Circle). False zeroes them there: its critic then cannot grow a slope in a
     coordinate the return does not depend on, which bootstrapping at the truncation of
-    the farthest episodes would extrapolate (README, "HIRO's defaults")."""
+    the farthest episodes would extrapolate (docs/results.md, "HIRO's defaults")."""
     low: TD3Config = dataclasses.field(default_factory=lambda: _level_defaults(128))
     """Low-level TD3 (acts in the env; random actions for its warmup_steps)."""
     high: TD3Config = dataclasses.field(default_factory=lambda: _level_defaults(100))

@@ -19,7 +19,7 @@ with x held, so the layer starts braking while braking is still possible. The de
 leaves Run's x out of its input (`safety.cost_model.drift=false
 safety.cost_model.spawn=env safety.cost_model.drop_invariant=false` is the paper's;
 `safety.layer=paper` sets all of it and `safety.bounds=clip`, `LAYERS`).
-Why these defaults differ from the paper: README ("Quick start", "Cost models").
+Why these defaults differ from the paper: docs/safety-layer.md ("The projection and the two named layers", "Cost models").
 
 `make_shield(cfg, env)` gives an enabled shield for `safe_*` names (the cost model from
 `cost_training.load_or_train`'s cache, trained on first use) and a disabled one otherwise,
