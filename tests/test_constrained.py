@@ -13,7 +13,7 @@ import optax
 import pytest
 from scipy.optimize import minimize
 
-from shrl_jax.algos import cpo, lagrangian, on_policy, ppo
+from shrl_jax.algos import actor_critic, constraint, cpo, ppo
 from shrl_jax.probe_envs import BANDIT_TARGET
 from shrl_jax.registry import RunConfig, make_env, make_train, seed_keys
 
@@ -35,19 +35,19 @@ def test_multiplier_rises_over_the_limit_and_stays_non_negative():
     lam = jnp.zeros(())
     opt = tx.init(lam)
     for _ in range(3):
-        lam, opt = lagrangian.multiplier_step(lam, opt, tx, jnp.asarray(5.0))
+        lam, opt = constraint.multiplier_step(lam, opt, tx, jnp.asarray(5.0))
     assert float(lam) == pytest.approx(0.3, rel=1e-3)  # Adam: ~lr per step
     for _ in range(10):
-        lam, opt = lagrangian.multiplier_step(lam, opt, tx, jnp.asarray(-5.0))
+        lam, opt = constraint.multiplier_step(lam, opt, tx, jnp.asarray(-5.0))
     assert float(lam) == 0.0  # under the limit it falls back to 0, never below
 
 
 def test_penalised_advantage_and_episode_cost_by_hand():
-    adv = lagrangian.penalised_advantage(jnp.array([1.0]), jnp.array([2.0]), jnp.asarray(3.0))
+    adv = constraint.penalised_advantage(jnp.array([1.0]), jnp.array([2.0]), jnp.asarray(3.0))
     np.testing.assert_allclose(np.asarray(adv), [(1.0 - 6.0) / 4.0])
     cost = jnp.array([[0.0, 1.0], [1.0, 1.0]])  # [T, E]: 3 of 4 steps cost
-    rollout = on_policy.Rollout(*(jnp.zeros((2, 2)),) * 7, cost=cost)
-    assert float(on_policy.episode_cost(rollout, 200)) == pytest.approx(150.0)
+    rollout = actor_critic.Rollout(*(jnp.zeros((2, 2)),) * 7, cost=cost)
+    assert float(constraint.episode_cost(rollout, 200)) == pytest.approx(150.0)
 
 
 def _qp(h, g, b, c, delta):

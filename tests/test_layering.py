@@ -17,8 +17,10 @@ SHRL_LAYERS = (
     ("safety.cost_data", "safety.cost_cache"),
     ("safety.cost_training",),
     ("safety.shield",),
-    ("algos.hiro_goals", "algos.on_policy", "algos.td3"),  # what algorithms share; algorithms, each
-    # importing only what lies below it
+    ("algos.hiro_goals", "algos.estimators", "algos.td3"),  # what algorithms share;
+    # algorithms, each importing only what lies below it
+    ("algos.actor_critic",),  # the on-policy methods' actor-critic
+    ("algos.constraint", "algos.on_policy"),  # their cost side; their trainer
     ("algos.hiro", "algos.ppo", "algos.trpo"),
     ("algos.cpo", "algos.lagrangian"),
     ("registry", "sharding", "evaluation"),  # knows every algorithm; seeds over

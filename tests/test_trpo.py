@@ -10,8 +10,9 @@ import pytest
 from jax.flatten_util import ravel_pytree
 
 from shrl_jax import probe_envs
-from shrl_jax.algos import on_policy, trpo
-from shrl_jax.algos.trpo import TRPO, Batch, TRPOConfig
+from shrl_jax.algos import actor_critic, estimators, trpo
+from shrl_jax.algos.actor_critic import Batch
+from shrl_jax.algos.trpo import TRPO, TRPOConfig
 from shrl_jax.probe_envs import BANDIT_TARGET
 from shrl_jax.registry import RunConfig, make_env, make_train, seed_keys
 from shrl_jax.safety.shield import Shield
@@ -30,15 +31,15 @@ def test_conjugate_gradient_solves_spd_systems():
         a = m @ m.T + 0.5 * np.eye(n)
         b = rng.normal(size=n)
         # CG is exact after n iterations in exact arithmetic; extra ones must stay put.
-        x = on_policy.conjugate_gradient(jnp.asarray(a).__matmul__, jnp.asarray(b), n + 4)
+        x = estimators.conjugate_gradient(jnp.asarray(a).__matmul__, jnp.asarray(b), n + 4)
         np.testing.assert_allclose(
             np.asarray(x), np.linalg.solve(a, b), rtol=1e-4, atol=1e-5
         )
     # a zero right-hand side gives x = 0 (no division by r^T r = 0)
-    x = on_policy.conjugate_gradient(lambda v: 2.0 * v, jnp.zeros(3), 10)
+    x = estimators.conjugate_gradient(lambda v: 2.0 * v, jnp.zeros(3), 10)
     np.testing.assert_array_equal(np.asarray(x), 0.0)
     # one iteration on a diagonal system with b an eigenvector is already exact
-    x = on_policy.conjugate_gradient(
+    x = estimators.conjugate_gradient(
         lambda v: jnp.array([2.0, 5.0]) * v, jnp.array([4.0, 0.0]), 1
     )
     np.testing.assert_allclose(np.asarray(x), [2.0, 0.0])
@@ -46,11 +47,11 @@ def test_conjugate_gradient_solves_spd_systems():
 
 def test_gaussian_kl_and_log_prob_hand_values():
     # KL(N(0,1) || N(1, e^2)) = 1 + (1 + 1) / (2 e^2) - 1/2 per dim
-    kl = on_policy.gaussian_kl(jnp.zeros(2), jnp.zeros(2), jnp.ones(2), jnp.ones(2))
+    kl = estimators.gaussian_kl(jnp.zeros(2), jnp.zeros(2), jnp.ones(2), jnp.ones(2))
     np.testing.assert_allclose(float(kl), 2 * (1 + 1 / np.exp(2) - 0.5), rtol=1e-6)
-    lp = on_policy.gaussian_log_prob(jnp.zeros(1), jnp.zeros(1), jnp.ones(1))
+    lp = estimators.gaussian_log_prob(jnp.zeros(1), jnp.zeros(1), jnp.ones(1))
     np.testing.assert_allclose(float(lp), -0.5 - 0.5 * np.log(2 * np.pi), rtol=1e-6)
-    ent = on_policy.gaussian_entropy(jnp.full((2,), 0.3))
+    ent = estimators.gaussian_entropy(jnp.full((2,), 0.3))
     np.testing.assert_allclose(float(ent), 2 * (0.3 + 0.5 * np.log(2 * np.pi * np.e)))
 
 
@@ -78,7 +79,7 @@ def test_gae_scan_equals_python_loop_with_truncations_and_terminals():
     done[3, 2] = trunc[3, 2] = 1.0
     done[7, 2] = 1.0
     term = done * (1.0 - trunc)
-    got = on_policy.gae(*map(jnp.asarray, (r, v, nv, term, done)), 0.9, 0.8)
+    got = estimators.gae(*map(jnp.asarray, (r, v, nv, term, done)), 0.9, 0.8)
     want = _gae_loop(r, v, nv, term, done, 0.9, 0.8)
     np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-6)
     # hand check of one truncated step: delta = r + gamma V(final_obs) - V(s)
@@ -242,7 +243,7 @@ def _run(cfg, shield=None):
     if shield is None:
         trainer = make_train(cfg, env)
     else:
-        trainer = trpo.make_train(cfg.loop, cfg.trpo, env, shield)
+        trainer = trpo.ALGORITHM.make_train(cfg.loop, cfg.trpo, env, shield)
     train = jax.jit(trainer.train)
     state, metrics = jax.block_until_ready(train(seed_keys(cfg)))
     return trainer, train, state, jax.tree.map(np.asarray, metrics)
@@ -382,7 +383,7 @@ def test_no_key_reuse(bandit):
 
 # --------------------------------------------------------------------------------------
 # The "anneal" exploration schedule (the safety benchmark's), shared by every on-policy
-# algorithm through make_on_policy_train
+# algorithm through on_policy.make_on_policy_train
 
 ANNEAL = RunConfig(
     env="probe_bandit",
@@ -397,7 +398,7 @@ ANNEAL = RunConfig(
 
 def test_annealed_log_std_hand_values():
     cfg = ANNEAL.trpo
-    stds = np.exp(np.asarray(on_policy.annealed_log_std(cfg, jnp.arange(5), 4)))
+    stds = np.exp(np.asarray(actor_critic.annealed_log_std(cfg, jnp.arange(5), 4)))
     # the line from 0.5 (rollout 0) to 0.01 (after the last of 4 rollouts)
     np.testing.assert_allclose(stds, [0.5, 0.3775, 0.255, 0.1325, 0.01], rtol=1e-5)
 
@@ -427,7 +428,7 @@ def test_anneal_samples_with_the_scheduled_std_and_updates_from_it(annealed):
         policy = _seed(state.agent.policy, seed)
         obs, act = roll.obs[seed, : n_roll // 2], roll.action[seed, : n_roll // 2]
         mean, _ = trainer.algo.dist(policy, obs)
-        want = on_policy.gaussian_log_prob(mean, jnp.log(0.01), act)
+        want = estimators.gaussian_log_prob(mean, jnp.log(0.01), act)
         np.testing.assert_allclose(np.asarray(roll.logp[seed, : n_roll // 2]),
                                    np.asarray(want), rtol=1e-4, atol=1e-3)
 

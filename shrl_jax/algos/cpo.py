@@ -25,20 +25,11 @@ import optax
 from flax import struct
 
 from shrl_jax.algos import trpo
-from shrl_jax.algos.on_policy import (
-    Batch,
-    CostConfig,
-    Rollout,
-    conjugate_gradient,
-    cost_targets,
-    episode_cost,
-    gaussian_entropy,
-    make_batch,
-    make_on_policy_train,
-    mean_policy,
-    validate_cost,
-)
-from shrl_jax.loop import Algorithm, LoopConfig, Trainer
+from shrl_jax.algos.actor_critic import Batch, Rollout, make_batch
+from shrl_jax.algos.constraint import COST_METRICS, CostConfig, CostCritic, validate_cost
+from shrl_jax.algos.estimators import conjugate_gradient, gaussian_entropy
+from shrl_jax.algos.on_policy import HoldsPolicy, Learner, on_policy_algorithm
+from shrl_jax.loop import LoopConfig
 
 EPS = 1e-8
 
@@ -102,7 +93,7 @@ def cpo_direction(v, w, lam, nu, case):
 
 
 @struct.dataclass
-class CPOState:
+class CPOState(HoldsPolicy):
     policy: dict
     value: dict
     value_opt: optax.OptState
@@ -115,16 +106,21 @@ class CPO(trpo.TRPO):
 
     cfg: CPOConfig
 
+    def __init__(self, cfg: CPOConfig, obs_size: int, action_size: int,
+                 episode_length: int):
+        super().__init__(cfg, obs_size, action_size)
+        self.cost_critic = CostCritic(self, episode_length)
+
     def init(self, key: jax.Array) -> CPOState:
         k_base, k_cost = jax.random.split(key)
         base = super().init(k_base)
-        _, cost_value = self.init_nets(k_cost)
+        cost_value, cost_value_opt = self.cost_critic.init(k_cost)
         return CPOState(
             policy=base.policy,
             value=base.value,
             value_opt=base.value_opt,
             cost_value=cost_value,
-            cost_value_opt=self.value_tx.init(cost_value),
+            cost_value_opt=cost_value_opt,
         )
 
     def cost_surrogate(self, policy: dict, batch: Batch, adv_c: jax.Array) -> jax.Array:
@@ -187,7 +183,6 @@ class CPO(trpo.TRPO):
 
 UPDATE_METRICS = (
     "loss/value",
-    "loss/cost_value",
     "train/kl",
     "train/step_accepted",
     "train/surrogate_gain",
@@ -199,9 +194,7 @@ UPDATE_METRICS = (
     "train/value_mean",
     "train/adv_std",
     "train/value_rejected",
-    "train/cost_value_rejected",
-    "train/episode_cost",
-    "train/updates",
+    *COST_METRICS,
 )
 
 
@@ -211,25 +204,21 @@ def validate(loop: LoopConfig, cfg: CPOConfig) -> None:
     validate_cost(cfg, "cpo")
 
 
-def make_train(loop: LoopConfig, cfg: CPOConfig, env, shield) -> Trainer:
-    """CPO (and safe-CPO with an enabled shield) as a `shrl_jax.loop.Trainer`."""
-    validate(loop, cfg)
-    algo = CPO(cfg, env.observation_size, env.action_size)
-    episode_length = env.episode_length
+def build(cfg: CPOConfig, env) -> Learner:
+    """CPO's learner on `env` (safe-CPO: the same, behind an enabled shield)."""
+    algo = CPO(cfg, env.observation_size, env.action_size, env.episode_length)
 
     def learn(agent: CPOState, rollout: Rollout, key: jax.Array):
         k_v, k_c = jax.random.split(key)
         batch, batch_m = make_batch(algo, agent.value, rollout)
-        adv_c, ret_c = cost_targets(algo, agent.cost_value, rollout)
-        j_c = episode_cost(rollout, episode_length)
-        c = (j_c - cfg.cost_limit) / episode_length
+        adv_c, ret_c, j_c = algo.cost_critic.targets(agent.cost_value, rollout)
+        c = (j_c - cfg.cost_limit) / env.episode_length
         policy, m = algo.policy_step(agent.policy, batch, adv_c, c)
         value, value_opt, value_m = algo.fit_value(
             agent.value, agent.value_opt, batch.obs, batch.ret, k_v
         )
-        cost_value, cost_opt, cost_m = algo.fit_value(
-            agent.cost_value, agent.cost_value_opt, batch.obs, ret_c, k_c,
-            name="cost_value",
+        cost_value, cost_opt, cost_m = algo.cost_critic.fit(
+            agent.cost_value, agent.cost_value_opt, batch.obs, ret_c, k_c
         )
         new = CPOState(
             policy=policy,
@@ -238,26 +227,9 @@ def make_train(loop: LoopConfig, cfg: CPOConfig, env, shield) -> Trainer:
             cost_value=cost_value,
             cost_value_opt=cost_opt,
         )
-        return new, {
-            **m,
-            **value_m,
-            **batch_m,
-            **cost_m,
-            "train/episode_cost": j_c,
-            "train/updates": jnp.ones((), jnp.float32),
-        }
+        return new, {**m, **value_m, **batch_m, **cost_m, "train/episode_cost": j_c}
 
-    return make_on_policy_train(
-        loop, env, shield, algo, algo.init, lambda a: a.policy,
-        lambda a, p: a.replace(policy=p), learn, UPDATE_METRICS
-    )
+    return Learner(algo, algo.init, learn, UPDATE_METRICS)
 
 
-ALGORITHM = Algorithm(
-    "cpo",
-    CPOConfig,
-    make_train,
-    validate,
-    periods=lambda c: (c.rollout_steps,),
-    policy=lambda algo, s: mean_policy(algo, s.agent.policy),
-)
+ALGORITHM = on_policy_algorithm("cpo", CPOConfig, validate, build)

@@ -6,7 +6,7 @@ the clipped surrogate (PPO paper, eq. 7)::
     L(theta) = E[ min(r A, clip(r, 1 - eps, 1 + eps) A) ],   r = pi_theta(a|s) / pi_old(a|s)
 
 with the global gradient norm clipped to `max_grad_norm`, then fits the value function as
-TRPO does. Rollout, GAE, the Gaussian policy and the value fit are `on_policy`'s.
+TRPO does. GAE, the Gaussian policy and the value fit are `actor_critic`'s.
 """
 
 from __future__ import annotations
@@ -18,22 +18,26 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from shrl_jax.algos.on_policy import (
+from shrl_jax.algos.actor_critic import (
     Batch,
     GaussianActorCritic,
     OnPolicyConfig,
-    Rollout,
+    validate_on_policy,
+)
+from shrl_jax.algos.estimators import (
     all_finite,
     gaussian_entropy,
     gaussian_kl,
-    make_batch,
-    make_on_policy_train,
-    mean_policy,
     minibatch_epochs,
-    validate_loop,
-    validate_on_policy,
 )
-from shrl_jax.loop import Algorithm, LoopConfig, Trainer
+from shrl_jax.algos.on_policy import (
+    HoldsPolicy,
+    Learner,
+    on_policy_algorithm,
+    plain_learner,
+    validate_loop,
+)
+from shrl_jax.loop import LoopConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,7 +85,7 @@ def clipped_surrogate(logp_new, logp_old, advantage, clip: float) -> jax.Array:
 
 
 @struct.dataclass
-class PPOState:
+class PPOState(HoldsPolicy):
     policy: dict
     """{"mean": flax params of the mean network, "log_std": [A]}."""
     policy_opt: optax.OptState
@@ -169,7 +173,6 @@ UPDATE_METRICS = (
     "train/value_mean",
     "train/adv_std",
     "train/value_rejected",
-    "train/updates",
 )
 
 
@@ -180,27 +183,9 @@ def validate(loop: LoopConfig, p: PPOConfig, prefix: str = "ppo") -> None:
     validate_loop_ppo(loop, p, prefix)
 
 
-def make_train(loop: LoopConfig, cfg: PPOConfig, env, shield) -> Trainer:
-    """PPO (and safe-PPO with an enabled shield) as a `shrl_jax.loop.Trainer`."""
-    validate(loop, cfg)
-    algo = PPO(cfg, env.observation_size, env.action_size)
-
-    def learn(agent: PPOState, rollout: Rollout, key: jax.Array):
-        batch, batch_m = make_batch(algo, agent.value, rollout)
-        agent, m = algo.update(agent, batch, key)
-        return agent, {**m, **batch_m, "train/updates": jnp.ones((), jnp.float32)}
-
-    return make_on_policy_train(
-        loop, env, shield, algo, algo.init, lambda a: a.policy,
-        lambda a, p: a.replace(policy=p), learn, UPDATE_METRICS
-    )
+def build(cfg: PPOConfig, env) -> Learner:
+    """PPO's learner on `env` (safe-PPO: the same, behind an enabled shield)."""
+    return plain_learner(PPO(cfg, env.observation_size, env.action_size), UPDATE_METRICS)
 
 
-ALGORITHM = Algorithm(
-    "ppo",
-    PPOConfig,
-    make_train,
-    validate,
-    periods=lambda p: (p.rollout_steps,),
-    policy=lambda algo, s: mean_policy(algo, s.agent.policy),
-)
+ALGORITHM = on_policy_algorithm("ppo", PPOConfig, validate, build)

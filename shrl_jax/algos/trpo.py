@@ -12,7 +12,7 @@ products, the full step sqrt(2 delta / x^T F x) x, and a backtracking line searc
 whose exact surrogate improves; if none does, the policy is kept
 (`train/step_accepted` = 0). Advantages are GAE, standardised per batch; the policy
 is a Gaussian over 64-64 tanh layers, the value a 64-64 tanh MLP fitted with Adam
-(`shrl_jax.algos.on_policy`, which also holds the rollout and the trainer).
+(`shrl_jax.algos.actor_critic`; the trainer is `shrl_jax.algos.on_policy`'s).
 """
 
 from __future__ import annotations
@@ -25,21 +25,21 @@ import optax
 from flax import struct
 from jax.flatten_util import ravel_pytree
 
-from shrl_jax.algos.on_policy import (
+from shrl_jax.algos.actor_critic import (
     Batch,
     GaussianActorCritic,
     OnPolicyConfig,
-    Rollout,
-    conjugate_gradient,
-    gaussian_entropy,
-    gaussian_kl,
-    make_batch,
-    make_on_policy_train,
-    mean_policy,
-    validate_loop,
     validate_on_policy,
 )
-from shrl_jax.loop import Algorithm, LoopConfig, Trainer
+from shrl_jax.algos.estimators import conjugate_gradient, gaussian_entropy, gaussian_kl
+from shrl_jax.algos.on_policy import (
+    HoldsPolicy,
+    Learner,
+    on_policy_algorithm,
+    plain_learner,
+    validate_loop,
+)
+from shrl_jax.loop import LoopConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,7 +75,7 @@ def validate_config(t: TRPOConfig, prefix: str = "trpo") -> None:
 
 
 @struct.dataclass
-class TRPOState:
+class TRPOState(HoldsPolicy):
     policy: dict
     """{"mean": flax params of the mean network, "log_std": [A]}."""
     value: dict
@@ -202,32 +202,12 @@ UPDATE_METRICS = (
     "train/value_mean",
     "train/adv_std",
     "train/value_rejected",
-    "train/updates",
 )
 
 
-def make_train(loop: LoopConfig, cfg: TRPOConfig, env, shield) -> Trainer:
-    """TRPO (and safe-TRPO with an enabled shield) as a `shrl_jax.loop.Trainer`: the
-    on-policy trainer (`on_policy.make_on_policy_train`) with TRPO's update."""
-    validate(loop, cfg)
-    algo = TRPO(cfg, env.observation_size, env.action_size)
-
-    def learn(agent: TRPOState, rollout: Rollout, key: jax.Array):
-        batch, batch_m = make_batch(algo, agent.value, rollout)
-        agent, m = algo.update(agent, batch, key)
-        return agent, {**m, **batch_m, "train/updates": jnp.ones((), jnp.float32)}
-
-    return make_on_policy_train(
-        loop, env, shield, algo, algo.init, lambda a: a.policy,
-        lambda a, p: a.replace(policy=p), learn, UPDATE_METRICS
-    )
+def build(cfg: TRPOConfig, env) -> Learner:
+    """TRPO's learner on `env` (safe-TRPO: the same, behind an enabled shield)."""
+    return plain_learner(TRPO(cfg, env.observation_size, env.action_size), UPDATE_METRICS)
 
 
-ALGORITHM = Algorithm(
-    "trpo",
-    TRPOConfig,
-    make_train,
-    validate,
-    periods=lambda t: (t.rollout_steps,),
-    policy=lambda algo, s: mean_policy(algo, s.agent.policy),
-)
+ALGORITHM = on_policy_algorithm("trpo", TRPOConfig, validate, build)
