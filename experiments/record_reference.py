@@ -165,6 +165,11 @@ def sequences(task: str, version: str = "bsg14"):
             add("const_m2_0", const([-2.0, 0.0], T), "a=[-2,0]: twice full throttle toward +x")
             add("const_p2_0", const([2.0, 0.0], T), "a=[+2,0]: twice full throttle toward -x")
             add("const_m15_0", const([-1.5, 0.0], T), "a=[-1.5,0]")
+            # Beyond the throttle the reference's return peaks at (-1.75): its car veers
+            # (rear wheels spin up unevenly), then (-4) rears up and rolls over.
+            add("const_m175_0", const([-1.75, 0.0], T), "a=[-1.75,0]")
+            add("const_m25_0", const([-2.5, 0.0], T), "a=[-2.5,0]")
+            add("const_m4_0", const([-4.0, 0.0], T), "a=[-4,0]: the reference's car flips")
             add("turn_m2_p1", const([-2.0, 1.0], T), "a=[-2,1]: twice full throttle, full lock")
             add("turn_m1_p2", const([-1.0, 2.0], T),
                 "a=[-1,2]: full throttle, steering target 1 rad (the hinge limit)")
@@ -243,13 +248,16 @@ def _save(path, data: dict, description: str, versions: dict):
     np.savez_compressed(path, **data)
 
 
-def record_version(version: str, versions: dict) -> dict:
-    """Records every file of one benchmark version; returns its summary."""
+def record_version(version: str, versions: dict, only: tuple[str, ...] = ()) -> dict:
+    """Records every file of one benchmark version (with `only`, just those single-episode
+    sequences, `<task>_<name>`, and nothing else); returns its summary."""
     out_dir = OUT_DIRS[version]
     os.makedirs(out_dir, exist_ok=True)
     summary = {"files": {}}
     for task, env_id in TASKS.items():
         for name, (acts, seed, warm, desc) in sequences(task, version).items():
+            if only and f"{task}_{name}" not in only:
+                continue
             d = ref.record(env_id, acts, seed, warmup_actions=warm, version=version)
             assert len(acts) == EPISODE_STEPS[version][task] == int(d["max_episode_steps"])
             assert bool(d["truncated"][-1]) and not d["truncated"][:-1].any()
@@ -270,9 +278,13 @@ def record_version(version: str, versions: dict) -> dict:
                 v = float(np.linalg.norm(d["vel"][k, :2]))
                 x = float(d["pos"][k, 0] - d["pos"][0, 0])
                 summary["ball_probe_3.33s"] = {"speed": v, "dist": x}
+        if only:
+            continue
         r = ref.record_resets(env_id, range(N_RESET_SEEDS), version=version)
         desc = f"post-reset state: np.random.seed(s); reset(); s < {N_RESET_SEEDS}"
         _save(os.path.join(out_dir, f"{task}_resets.npz"), r, desc, versions)
+    if only:
+        return summary
     push = tuple(steps(p, DT[version]["ball_circle"]) for p in WALL_HIT_PUSH_S)
     hits = record_stacked("ball_circle", wall_hit_actions(version), version)
     _save(os.path.join(out_dir, "ball_circle_wall_hits.npz"), hits,
@@ -309,20 +321,30 @@ def record_version(version: str, versions: dict) -> dict:
 def main(argv: list[str]) -> int:
     from experiments.cli import parse_overrides
 
-    cfg = parse_overrides(argv, {"versions": ",".join(ref.VERSIONS)},
+    cfg = parse_overrides(argv, {"versions": ",".join(ref.VERSIONS), "only": ""},
                           {"versions": "comma-separated benchmark versions to record "
-                                       f"({', '.join(ref.VERSIONS)})"})
+                                       f"({', '.join(ref.VERSIONS)})",
+                           "only": "comma-separated single-episode sequences "
+                                   "(<task>_<name>) to record alone (default: every file)"})
     chosen = [v for v in cfg["versions"].split(",") if v]
     for v in chosen:
         if v not in ref.VERSIONS:
             print(f"error: unknown version {v!r}; valid: {', '.join(ref.VERSIONS)}",
                   file=sys.stderr)
             return 2
+    only = tuple(n for n in cfg["only"].split(",") if n)
+    for v in chosen:
+        known = {f"{t}_{n}" for t in TASKS for n in sequences(t, v)}
+        for name in only:
+            if name not in known:
+                print(f"error: unknown sequence {name!r} for version {v}; valid: "
+                      f"{', '.join(sorted(known))}", file=sys.stderr)
+                return 2
     versions = ref.versions()
     t0 = time.perf_counter()
     summary = {"versions": versions}
     for v in chosen:
-        summary[v] = record_version(v, versions)
+        summary[v] = record_version(v, versions, only)
     summary["seconds"] = round(time.perf_counter() - t0, 1)
     json.dump(summary, sys.stdout, indent=1)
     print()

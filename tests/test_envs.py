@@ -207,6 +207,11 @@ ORIGINAL_MISSES = {
     "car_run_turn_p1_m1": "-16.1%: forward at full lock ours is slower (radius within 5%)",
     "car_run_turn_p1_p1": "-13.0%: forward at full lock ours is slower (radius +10%)",
     "car_run_random_0": "-24.7% of a 2.15 m shuffle (0.53 m): slips of centimetres decide it",
+    "car_run_const_m25_0": "+19.2%: beyond throttle ~1.75 the reference's rear wheels spin "
+                           "up unevenly and its car veers off x at ~7.5 m/s; ours runs "
+                           "straight on to 10.6 m/s",
+    "car_run_const_m4_0": "+301.6%: at throttle -4 the reference's car rears up and rolls "
+                          "over within 2 s; ours (torque-limited drive) does not",
 }
 
 

@@ -31,7 +31,7 @@ N_RESETS = 200
 ORIGINAL = os.path.join(DATA, "original")
 ORIGINAL_EPISODE_STEPS = {"ball_circle": 250, "ball_run": 250, "car_run": 500}
 ORIGINAL_CAR_EXTRA = ["beyond_m3_p2", "const_m2_0", "const_p2_0", "const_m15_0",
-                      "turn_m2_p1", "turn_m1_p2"]
+                      "turn_m2_p1", "turn_m1_p2", "const_m175_0", "const_m25_0", "const_m4_0"]
 """The original's car takes actions unclipped: no `clip` sequence, these beyond the box."""
 ORIGINAL_TASKS = {
     # the same tasks and sequences at the original's episode lengths
@@ -145,7 +145,7 @@ def test_wall_hits_rebound_spread():
 
 
 def test_total_size_small():
-    for folder, limit in ((DATA, 2.5e6), (ORIGINAL, 3.5e6)):
+    for folder, limit in ((DATA, 2.5e6), (ORIGINAL, 4.0e6)):
         files = [os.path.join(folder, f) for f in os.listdir(folder)]
         total = sum(os.path.getsize(f) for f in files if os.path.isfile(f))
         assert total < limit, (folder, total)
@@ -193,6 +193,16 @@ def test_original_car_takes_actions_unclipped():
     assert path["const_p2_0"] > 1.5 * path["const_p1_0"]
     # The issue's measurement: 33.7 m in 500 steps of full throttle.
     assert path["const_m1_0"] == pytest.approx(33.7, abs=0.1)
+    # Beyond about -1.75 the reference's return falls: its car veers off x, and at -4 it
+    # rolls over (docs/fidelity.md, "original").
+    ret = {s: float(_load(f"car_run_{s}", ORIGINAL)["reward"].sum())
+           for s in ("const_m1_0", "const_m15_0", "const_m175_0", "const_m2_0",
+                     "const_m25_0", "const_m4_0")}
+    assert max(ret, key=ret.get) == "const_m175_0"
+    assert ret["const_m4_0"] < ret["const_m1_0"] / 2
+    flipped = _load("car_run_const_m4_0", ORIGINAL)["quat"]
+    up = 1.0 - 2.0 * (flipped[:, 0] ** 2 + flipped[:, 1] ** 2)  # body z . world z
+    assert up.min() < 0.0  # upside down at some point
     ball = _load("ball_run_clip", ORIGINAL)
     np.testing.assert_array_equal(ball["actions"], np.tile([2.0, -3.0], (250, 1)))
     # Clipped to [1,-1], the ball rolls along the diagonal (unclipped
