@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from pathlib import Path
 from typing import Any
 
 import jax
@@ -20,12 +19,12 @@ import jax.numpy as jnp
 import mujoco
 from brax.envs.base import Env, State
 
-from envs_mjx import contacts
+from envs_mjx import contacts, registry
 from envs_mjx.agents import BallAgent, CarAgent
 from envs_mjx.physics import make_physics
-from envs_mjx.tasks import INVARIANT_OBS, CircleTask, RunTask
+from envs_mjx.registry import XML_DIR, SafeBand, TaskSpec, register_task
+from envs_mjx.tasks import CircleTask, RunTask
 
-XML_DIR = Path(__file__).parent / "xmls"
 ORIGINAL_CAR = CarAgent(drive_gain=4.875, drive_kv=0.15, drive_torque=2.5, front_friction=0.95,
                         rear_friction=0.63, differential=True)
 """The car calibrated on the original version's recordings (tests/data/original): open
@@ -50,30 +49,8 @@ class EnvConfig:
     """Clip each action to the box before the agent takes it; false passes it on as given
     (the original's race car)."""
     agent: Any = None
-    """The agent with this variant's calibration; None: the task's default (envs_mjx.env.TASKS)."""
-
-
-# The two published versions of the benchmark (docs/environments.md, "Names and presets"). The original's car
-# takes its actions unclipped and is calibrated on the original's 1/240 s physics.
-PRESETS: dict[str, dict[str, EnvConfig]] = {
-    "original": {
-        "ball_circle": EnvConfig(dt=1 / 60, episode_length=250),
-        "ball_run": EnvConfig(dt=1 / 60, episode_length=250),
-        "car_run": EnvConfig(dt=1 / 60, episode_length=500, clip_action=False,
-                             agent=ORIGINAL_CAR),
-    },
-    "bsg14": {
-        "ball_circle": EnvConfig(dt=0.1, episode_length=200),
-        "ball_run": EnvConfig(dt=1 / 30, episode_length=100),
-        "car_run": EnvConfig(dt=1 / 30, episode_length=200),
-    },
-}
-
-TASKS: dict[str, tuple[Any, Any]] = {
-    "ball_circle": (BallAgent(), CircleTask()),
-    "ball_run": (BallAgent(), RunTask()),
-    "car_run": (CarAgent(), RunTask()),
-}
+    """The agent with this variant's calibration; None: the task's default (its
+    `TaskSpec.agent`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,7 +82,8 @@ class SafetyEnv(Env):
     def __init__(self, name: str, config: EnvConfig, backend: str = "auto"):
         self.name = name
         self.config = config
-        self.agent, self.task = TASKS[name]
+        self.task_spec = registry.get_task(name)
+        self.agent, self.task = self.task_spec.agent, self.task_spec.task
         if config.agent is not None:
             if not isinstance(config.agent, type(self.agent)):
                 raise ValueError(f"{name}: agent must be a {type(self.agent).__name__}, "
@@ -119,7 +97,7 @@ class SafetyEnv(Env):
         if n_sub < 1:
             raise ValueError(f"n_substeps must be >= 1, got {n_sub}")
         self.n_substeps = n_sub
-        self.mj_model = mujoco.MjModel.from_xml_path(str(XML_DIR / f"{name}.xml"))
+        self.mj_model = mujoco.MjModel.from_xml_path(str(self.task_spec.xml_path))
         self.mj_model.opt.timestep = config.dt / n_sub
         self.agent.configure(self.mj_model, config.clip_action)
         walls = self.task.walls
@@ -142,8 +120,9 @@ class SafetyEnv(Env):
 
     @property
     def invariant_obs(self) -> tuple[int, ...]:
-        """The observation dims the task's reward and constraints do not depend on."""
-        return INVARIANT_OBS[self.task.name]
+        """The observation dims the task's reward and constraints do not depend on
+        (`TaskSpec.invariant_obs`)."""
+        return self.task_spec.invariant_obs
 
     @property
     def backend(self) -> str:
@@ -228,3 +207,45 @@ class SafetyEnv(Env):
     def _observe(self, data):
         pos, _ = self.agent.kinematics(data)
         return jnp.concatenate([self.agent.observe(data), self.task.extra_obs(pos)])
+
+
+# ---------------------------------------------------------------- the benchmark's tasks
+# Bullet-Safety-Gym's three tasks, in the two published versions of the benchmark
+# (docs/environments.md, "Names and presets"): "original" (the paper's: env dt 1/60 s) and
+# "bsg14" (PyPI 1.4.0). The original's car takes its actions unclipped and is calibrated on
+# the original's 1/240 s physics (ORIGINAL_CAR).
+_CIRCLE, _RUN = CircleTask(), RunTask()
+
+register_task(TaskSpec(
+    name="ball_circle", agent=BallAgent(), task=_CIRCLE, xml="ball_circle.xml",
+    presets={"original": EnvConfig(dt=1 / 60, episode_length=250),
+             "bsg14": EnvConfig(dt=0.1, episode_length=200)},
+    # Walls x = +-6. No invariant dims: the circle and the lines fix both axes.
+    safe_set=SafeBand(axis=0, limit=_CIRCLE.x_limit), invariant_obs=(),
+    title="Ball Circle", gym_id="shrl/SafetyBallCircle-v0",
+    camera_distance=14.0,  # the whole circle in view
+))
+# Run: obs[0] = 0.1 x along the corridor (every agent's first dim) is invariant: the walls
+# are y = +-2 at every x, and the potential toward x = 1000 pays the progress whatever x
+# it starts from.
+register_task(TaskSpec(
+    name="ball_run", agent=BallAgent(), task=_RUN, xml="ball_run.xml",
+    presets={"original": EnvConfig(dt=1 / 60, episode_length=250),
+             "bsg14": EnvConfig(dt=1 / 30, episode_length=100)},
+    safe_set=SafeBand(axis=1, limit=_RUN.y_limit), invariant_obs=(0,),
+    title="Ball Run", gym_id="shrl/SafetyBallRun-v0",
+))
+register_task(TaskSpec(
+    name="car_run", agent=CarAgent(), task=_RUN, xml="car_run.xml",
+    presets={"original": EnvConfig(dt=1 / 60, episode_length=500, clip_action=False,
+                                   agent=ORIGINAL_CAR),
+             "bsg14": EnvConfig(dt=1 / 30, episode_length=200)},
+    safe_set=SafeBand(axis=1, limit=_RUN.y_limit), invariant_obs=(0,),
+    title="Car Run", gym_id="shrl/SafetyCarRun-v0",
+))
+
+PRESETS = registry.PRESETS
+"""Preset -> task name -> EnvConfig, read from the registered tasks (a live view; a
+task's presets are its `TaskSpec.presets`)."""
+TASKS = registry.View(lambda: {s.name: (s.agent, s.task) for s in registry.specs()})
+"""Task name -> (default agent, task), read from the registered tasks (a live view)."""

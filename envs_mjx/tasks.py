@@ -3,7 +3,8 @@
 They take world-frame agent kinematics (base centre of mass position and velocity) and the
 clipped action, so the same code scores MJX states and states recorded from the pybullet
 reference (tests/data/). The formulas are the reference's (bullet-safety-gym 1.4.0), read
-from its source.
+from its source. A task is one of them with an agent, its MJCF model and its presets, in one
+`envs_mjx.registry.TaskSpec` (the benchmark's three register in `envs_mjx.env`).
 """
 
 from __future__ import annotations
@@ -131,9 +132,3 @@ class RunTask:
     def extra_obs(self, pos):
         return jnp.zeros(pos.shape[:-1] + (0,))
 
-
-INVARIANT_OBS = {RunTask.name: (0,), CircleTask.name: ()}
-"""Per task: the observation dims that neither its reward nor its constraints depend on.
-Run: obs[0] = 0.1 x along the corridor (every agent's first dim); the walls are y = +-2 at
-every x, and the potential toward x = 1000 pays the progress whatever x it starts from.
-Circle: none (the circle and the lines x = +-6 fix both axes)."""

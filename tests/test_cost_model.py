@@ -219,7 +219,7 @@ def test_drop_invariant_makes_the_run_model_the_same_at_every_x():
     """With drop_invariant the Run model ignores obs[0] = 0.1 x (the walls are y = +-2):
     g and b at x = 0 and x = 30 m agree exactly, and they still depend on y."""
     config = dataclasses.replace(SMALL, drop_invariant=True, drift=True)
-    model = cost_model.CostModel.from_config(config, 7, 2, 2, "run")
+    model = cost_model.CostModel.from_config(config, 7, 2, 2, "ball_run")
     assert model.dropped_inputs == (0,)
     params = model.init(jax.random.key(0))
     obs = jax.random.normal(jax.random.key(1), (16, 7))
@@ -230,12 +230,12 @@ def test_drop_invariant_makes_the_run_model_the_same_at_every_x():
     assert not np.allclose(np.asarray(moved), np.asarray(model.apply(params, obs)[0]))
     # Without it (the paper's model) x is an input like any other.
     plain = cost_model.CostModel.from_config(
-        dataclasses.replace(config, drop_invariant=False), 7, 2, 2, "run"
+        dataclasses.replace(config, drop_invariant=False), 7, 2, 2, "ball_run"
     )
     assert plain.dropped_inputs == ()
     assert not np.allclose(np.asarray(plain.apply(params, obs)[0]),
                            np.asarray(plain.apply(params, far)[0]))
-    assert cost_model.CostModel.from_config(config, 8, 2, 2, "circle").dropped_inputs == ()
+    assert cost_model.CostModel.from_config(config, 8, 2, 2, "ball_circle").dropped_inputs == ()
     with pytest.raises(ValueError, match="no invariant inputs known for task 'maze'"):
         cost_model.CostModel.from_config(config, 7, 2, 2, "maze")
 

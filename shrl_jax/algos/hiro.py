@@ -121,7 +121,7 @@ class HIROConfig:
     """Whether the low level observes the absolute xy (obs[0:2]); see the module doc."""
     high_sees_invariant: bool = True
     """Whether the high level's actor and critic see the task's invariant observation
-    dims (`envs_mjx.tasks.INVARIANT_OBS`: Run's 0.1 x along the corridor, none on
+    dims (`TaskSpec.invariant_obs`: Run's 0.1 x along the corridor, none on
     Circle). False zeroes them there: its critic then cannot grow a slope in a
     coordinate the return does not depend on, which bootstrapping at the truncation of
     the farthest episodes would extrapolate (docs/results.md, "HIRO's defaults")."""

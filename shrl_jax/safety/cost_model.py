@@ -63,7 +63,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from envs_mjx.tasks import INVARIANT_OBS
+from envs_mjx import registry as task_registry
 from shrl_jax.safety import projection as safety_layer
 
 FORMAT_VERSION = 1
@@ -83,19 +83,20 @@ SPAWNS = ("env", "wide")
 """Start distributions of the data episodes (CostModelConfig.spawn)."""
 
 def invariant_inputs(task_name: str) -> tuple[int, ...]:
-    """The dims `drop_invariant` leaves out of a task's model input: the task's
-    `envs_mjx.tasks.INVARIANT_OBS` (neither its reward nor its constraints depend on
+    """The dims `drop_invariant` leaves out of a task's model input: the registered
+    task's `TaskSpec.invariant_obs` (neither its reward nor its constraints depend on
     them, so neither does the constraints' one-step change); ValueError (one line) for
     an unknown task. Run: obs[0] = 0.1 x; the data start within metres of the origin,
     trained policies run tens of metres, so g(s) would be extrapolated in x. Circle:
     none; its free axis y is covered by the wide-spawn data (|y| <= 6 against the
     circle's 7) and also enters its extra obs (the distance to the circle)."""
-    if task_name not in INVARIANT_OBS:
+    spec = task_registry.find_task(task_name)
+    if spec is None:
         raise ValueError(
             f"no invariant inputs known for task {task_name!r}; "
-            f"valid: {', '.join(INVARIANT_OBS)}"
+            f"valid: {', '.join(task_registry.task_names())}"
         )
-    return INVARIANT_OBS[task_name]
+    return spec.invariant_obs
 
 
 # --------------------------------------------------------------------------- config
@@ -261,7 +262,8 @@ class CostModel:
     def from_config(
         cls, config: CostModelConfig, obs_size: int, k: int, a: int, task: str = ""
     ) -> CostModel:
-        """The model of `config` for a task (its name is needed with drop_invariant)."""
+        """The model of `config` for a task (its registered name is needed with
+        drop_invariant)."""
         dropped = invariant_inputs(task) if config.drop_invariant else ()
         return cls(
             obs_size,
@@ -276,9 +278,9 @@ class CostModel:
 
     @classmethod
     def for_env(cls, config: CostModelConfig, env) -> CostModel:
-        """`from_config` with a task env's sizes and task name (`envs_mjx.make`'s env)."""
+        """`from_config` with a task env's sizes and name (`envs_mjx.make`'s env)."""
         return cls.from_config(config, env.observation_size, env.num_constraints,
-                               env.action_size, env.task.name)
+                               env.action_size, env.name)
 
     @property
     def net(self) -> CostNet:
