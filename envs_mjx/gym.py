@@ -4,8 +4,8 @@
 autoreset and returns NumPy arrays; `SafetyGymEnv` is one env on the same compiled programs;
 `SafetyGymnasiumWrapper` gives Safety-Gymnasium's six-item step. All wrap
 `envs_mjx.make(name, preset, backend, **overrides)` and take its keywords; importing this
-module registers `shrl/SafetyBallCircle-v0`, `shrl/SafetyBallRun-v0` and
-`shrl/SafetyCarRun-v0` with Gymnasium.
+module registers every task's `TaskSpec.gym_id` with Gymnasium (`shrl/SafetyBallCircle-v0`,
+`shrl/SafetyBallRun-v0`, `shrl/SafetyCarRun-v0`, and those of tasks registered later).
 """
 
 from __future__ import annotations
@@ -25,14 +25,11 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
 import envs_mjx
+from envs_mjx import registry
 from envs_mjx.env import ACTION_BOUND, EnvConfig, SafetyEnv
 
-GYM_IDS = {
-    "shrl/SafetyBallCircle-v0": "ball_circle",
-    "shrl/SafetyBallRun-v0": "ball_run",
-    "shrl/SafetyCarRun-v0": "car_run",
-}
-"""Gymnasium id -> envs_mjx task name."""
+GYM_IDS = registry.View(lambda: {s.gym_id: s.name for s in registry.specs() if s.gym_id})
+"""Gymnasium id -> envs_mjx task name, read from the registered tasks (`TaskSpec.gym_id`)."""
 STEP_INFO = ("cost", "cost_continuous", "constraints", "invalid_action", "physics_diverged")
 """What every info holds, a reset's and an autoreset step's too: the 0/1 cost, the paper's
 continuous cost (the largest constraint), the constraint vector (arctan of the distance past
@@ -374,7 +371,8 @@ class SafetyGymnasiumVectorWrapper(gymnasium.vector.VectorWrapper):
 
 
 def register() -> None:
-    """Registers GYM_IDS with Gymnasium (done on import; repeated calls do nothing)."""
+    """Registers GYM_IDS with Gymnasium (done on import; repeated calls do nothing). A task
+    registered later gets its id then, and an unregistered task's id goes with it."""
     for env_id, name in GYM_IDS.items():
         if env_id not in gymnasium.registry:
             gymnasium.register(
@@ -385,7 +383,13 @@ def register() -> None:
             )
 
 
-register()
+def _unregister(spec) -> None:
+    if spec.gym_id and spec.gym_id in gymnasium.registry:
+        del gymnasium.registry[spec.gym_id]
+    _programs.cache_clear()  # a task registered again under the name is another task
+
+
+registry.watch(lambda spec: register(), _unregister)
 
 __all__ = [
     "GYM_IDS",

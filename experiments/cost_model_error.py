@@ -144,7 +144,7 @@ def measure(out: Path, data: dict, drop_invariant: str, entry: str = "") -> dict
     pred = np.asarray(predict(params, data["obs"], data["c"], data["action"]))
     err = np.abs(pred - data["c_next"]).max(axis=-1)  # the worse of the constraints
     near = np.abs(data["c"]).min(axis=-1) < config.near_boundary
-    free = 1 if env.task.name == "circle" else 0
+    free = 1 - env.task_spec.safe_set.axis  # the axis along the walls
     # obs[0:2] = 0.1 xy on both agents; velocity: 0.2 v (ball) or v (car) in obs[2:4]
     along = 10.0 * np.abs(data["obs"][:, free])
     speed = np.linalg.norm(data["obs"][:, 2:4], axis=-1) / (

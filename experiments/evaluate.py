@@ -68,7 +68,7 @@ def render_frames(env, qpos: np.ndarray, width: int, height: int) -> list[np.nda
     camera = mujoco.MjvCamera()
     camera.type = mujoco.mjtCamera.mjCAMERA_TRACKING
     camera.trackbodyid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "agent")
-    far = 14.0 if env.name == "ball_circle" else 7.0  # the whole circle in view
+    far = env.task_spec.camera_distance  # the task's: Ball Circle's has the circle in view
     camera.distance, camera.elevation, camera.azimuth = far, -35.0, 90.0
     renderer = mujoco.Renderer(model, height, width)
     frames = []

@@ -45,13 +45,15 @@ from pathlib import Path
 
 import numpy as np
 
+from envs_mjx import registry as task_registry
 from experiments.cli import parse_overrides
 from shrl_jax.preemption import PREEMPTED_EXIT_CODE
 from shrl_jax.run_lock import RunLock
 
 PAPER_ALGOS = ("hiro", "safe_hiro", "trpo", "safe_trpo")
 PAPER_ENVS = ("ball_run", "ball_circle", "car_run")
-TITLES = {"ball_run": "Ball Run", "ball_circle": "Ball Circle", "car_run": "Car Run"}
+TITLES = task_registry.by_name("title")
+"""Task name -> its display title (`TaskSpec.title`), for every registered task."""
 
 DEFAULTS = {
     "preset": "original",

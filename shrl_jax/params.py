@@ -1,6 +1,11 @@
 """Per-task, per-algorithm run defaults: the RunConfig keys that `algo=` sets for `env=`
 before the user's own (which win). Every number a run starts from, in one place; the
-algorithms' own hyperparameter defaults are their config dataclasses."""
+algorithms' own hyperparameter defaults are their config dataclasses.
+
+These are learning settings, so they live here and not in the tasks' specs
+(`envs_mjx.registry.TaskSpec`): keyed by the registered task names, a task without an
+entry of its own gets the algorithm's (the `None` entry; tests/test_task_registry.py
+checks that every named entry is a registered task)."""
 
 from __future__ import annotations
 
@@ -70,12 +75,13 @@ def goal_range_scale(env_name: str, preset: str) -> float:
     its ratio to the top reach (Circle 1.49x, Ball Run 2.98x, Car Run 1.74x). A given
     `hiro.goal_range=` wins (it is the user's, in metres / 10 for its own window), and a
     changed `hiro.c` is not scaled for."""
-    from envs_mjx.env import PRESETS  # the presets' timings: one table, the env's
+    from envs_mjx import registry  # the presets' timings: the task's own
 
-    if env_name not in PRESETS["original"] or preset not in PRESETS:
+    spec = registry.find_task(env_name)
+    if spec is None or preset not in spec.presets or "original" not in spec.presets:
         return 1.0
     # rounded, as is the scaled range (0.3 * 6.0 = 1.7999999999999998): float noise
-    return round(PRESETS[preset][env_name].dt / PRESETS["original"][env_name].dt, 9)
+    return round(spec.presets[preset].dt / spec.presets["original"].dt, 9)
 
 
 def run_defaults(algo: str, env_name: str, preset: str = "original") -> dict:

@@ -55,20 +55,18 @@ TEST_ENVS_VAR = "SHRL_TEST_ENVS"
 
 def register_env(name: str, make: Callable[[str, str], object], test_only: bool = False):
     """Makes `make(preset, physics) -> brax Env` the env `name`; a test-only env (a probe
-    with known values) is a valid `env=` only where SHRL_TEST_ENVS=1."""
+    with known values) is a valid `env=` only where SHRL_TEST_ENVS=1. The tasks
+    (`envs_mjx.register_task`) need no line here: every registered task is an env."""
     (_TEST_ENVS if test_only else _ENVS)[name] = make
 
 
 def env_names() -> tuple[str, ...]:
-    """The valid `env=` values: the tasks, and the test envs where they are enabled."""
+    """The valid `env=` values: the registered tasks (`envs_mjx.task_names`, read now),
+    the envs registered here, and the test envs where they are enabled."""
     tests = tuple(_TEST_ENVS) if os.environ.get(TEST_ENVS_VAR) == "1" else ()
-    return (*_ENVS, *tests)
+    return (*envs_mjx.task_names(), *_ENVS, *tests)
 
 
-for _task in envs_mjx.ENV_NAMES:
-    register_env(
-        _task, lambda preset, physics, name=_task: envs_mjx.make(name, preset, backend=physics)
-    )
 for _probe in probe_envs.PROBE_NAMES:
     register_env(_probe, lambda preset, physics, name=_probe: probe_envs.make_probe(name), True)
 
@@ -80,7 +78,7 @@ class RunSettings(LoopConfig):
     loop (`LoopConfig`'s fields), the safety layer, and where it is stored."""
 
     env: str = "ball_run"
-    """Task: ball_circle, ball_run, car_run."""
+    """Task: ball_circle, ball_run, car_run (or any task registered with envs_mjx)."""
     algo: str = "td3"
     """Algorithm: td3, hiro, trpo, ppo, trpo_lag, ppo_lag, cpo, or safe_ + one of them."""
     preset: str = "original"
@@ -189,3 +187,5 @@ def make_env(cfg: RunConfig):
 def seed_keys(cfg: RunConfig) -> jax.Array:
     """One key per seed: jax.random.key(seed + i)."""
     return jax.vmap(jax.random.key)(cfg.seed + jnp.arange(cfg.seeds, dtype=jnp.uint32))
+    if cfg.env in envs_mjx.task_names():
+        return envs_mjx.make(cfg.env, cfg.preset, backend=cfg.physics)

@@ -22,14 +22,9 @@ from pathlib import Path
 
 from experiments.bench.report import ROOT, machine_stamp
 from experiments.bench.report import cores as usable_cores
+from experiments.reference_env import TASK_IDS as REFERENCE_IDS
 
 BACKEND_LABELS = {"mujoco": "MuJoCo C (default on CPU)", "mjx": "MJX"}
-
-REFERENCE_IDS = {
-    "ball_circle": "SafetyBallCircle-v0",
-    "ball_run": "SafetyBallRun-v0",
-    "car_run": "SafetyCarRun-v0",
-}
 
 
 def _worker(task: str, backend: str, batch: int, steps: int, repeats: int) -> dict:
@@ -129,6 +124,10 @@ def mujoco_c_speed(task: str, steps: int, repeats: int) -> float:
 
 
 def reference_speed(task: str, steps: int, repeats: int) -> float | None:
+    """The pybullet reference's env steps/s on `task`'s counterpart (None: the reference
+    is not installed, or the task has none: `experiments.reference_env.TASK_IDS`)."""
+    if task not in REFERENCE_IDS:
+        return None
     try:
         from experiments import reference_env
 
@@ -147,8 +146,11 @@ def bench_envs(quick: bool) -> str:
     # The same rollout length in both modes, so a full run reuses the quick run's compiled
     # programs from the persistent cache.
     steps, repeats = (100, 3) if quick else (100, 5)
+    import envs_mjx
+
     rows = []
-    for task in REFERENCE_IDS:
+    # Every registered task (`envs_mjx.register_task`) with the preset the reference ships.
+    for task in (t for t in envs_mjx.task_names() if "bsg14" in envs_mjx.get_task(t).presets):
         ref = reference_speed(task, 2000 if quick else 5000, 3)
         c_speed = mujoco_c_speed(task, 2000 if quick else 5000, 3)
         for backend in ("mujoco", "mjx"):

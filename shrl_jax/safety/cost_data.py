@@ -144,7 +144,8 @@ class WideSpawn(Wrapper):
     ball_run states and 0.05% of ball_circle states lie within 0.1 m of one, and the
     car (which spawns at the origin and, under random steering, drifts less than
     0.2 m sideways in an episode) never gets there. This wrapper draws the start's
-    wall coordinate from U(-(limit + 1), limit + 1) (1 m past each wall), the other
+    wall coordinate (the task's ``TaskSpec.safe_set``: walls at +-limit across one
+    axis) from U(-(limit + 1), limit + 1) (1 m past each wall), the other
     coordinate from U(-limit, limit), and the heading from U(-pi, pi); the agent's
     own spawn height and joint noise are kept, and the env's ``reset_to`` finishes
     the reset as usual. Actions stay i.i.d. uniform, so they are independent of s.
@@ -154,11 +155,9 @@ class WideSpawn(Wrapper):
 
     def reset(self, rng: jax.Array) -> State:
         env = self.env
-        task = env.task
-        if hasattr(task, "y_limit"):  # Run: walls y = +-y_limit
-            axis, limit = 1, task.y_limit
-        else:  # Circle: walls x = +-x_limit
-            axis, limit = 0, task.x_limit
+        # The task's walls: x = +-limit (axis 0, Circle) or y = +-limit (axis 1, Run).
+        band = env.task_spec.safe_set
+        axis, limit = band.axis, band.limit
         k_wall, k_other, k_yaw, k_agent = jax.random.split(rng, 4)
         wall = jax.random.uniform(
             k_wall, (), minval=-(limit + self.MARGIN), maxval=limit + self.MARGIN
