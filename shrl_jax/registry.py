@@ -181,11 +181,11 @@ def make_env(cfg: RunConfig):
     names = env_names()
     if cfg.env not in names:
         raise ValueError(f"unknown env {cfg.env!r}; valid: {', '.join(names)}")
+    if cfg.env in envs_mjx.task_names():
+        return envs_mjx.make(cfg.env, cfg.preset, backend=cfg.physics)
     return {**_ENVS, **_TEST_ENVS}[cfg.env](cfg.preset, cfg.physics)
 
 
 def seed_keys(cfg: RunConfig) -> jax.Array:
     """One key per seed: jax.random.key(seed + i)."""
     return jax.vmap(jax.random.key)(cfg.seed + jnp.arange(cfg.seeds, dtype=jnp.uint32))
-    if cfg.env in envs_mjx.task_names():
-        return envs_mjx.make(cfg.env, cfg.preset, backend=cfg.physics)
