@@ -47,6 +47,7 @@ from shrl_jax.registry import (
     RUN_CONTROL_FIELDS,
     RunConfig,
     env_names,
+    foreign_key,
     run_defaults,
     validate,
 )
@@ -124,6 +125,10 @@ def parse(argv: list[str]) -> tuple[RunConfig, set[str], bool]:
                "safety.layer": tuple(LAYERS)}
     parsed = parse_overrides(argv, values, docs, choices, signed=SIGNED_KEYS)
     given = {a.partition("=")[0] for a in argv}
+    for key in sorted(given):
+        why = foreign_key(key, parsed["algo"])
+        if why:
+            raise SystemExit(f"error: {why}")
     # algo= picks the algorithm's defaults for the env (e.g. TRPO's many envs per
     # seed); the user's own keys win over them.
     defaults = run_defaults(parsed["algo"], parsed["env"], parsed["preset"])
@@ -136,6 +141,8 @@ def parse(argv: list[str]) -> tuple[RunConfig, set[str], bool]:
     if want_help:
         flat, _ = configs.flatten(cfg)
         for key, value in flat.items():
+            if foreign_key(key, cfg.algo):
+                continue  # another algorithm's option, or the layer of a safe_ one
             shown = ",".join(map(str, value)) if isinstance(value, tuple) else value
             _print(f"{key}={shown}  # {docs[key]}")
     return cfg, given, want_help

@@ -104,8 +104,16 @@ def cell_dir(out: Path, env: str, algo: str) -> Path:
     return out / f"{env}__{algo}"
 
 
+def cell_words(algo: str, passthrough: list[str]) -> list[str]:
+    """The passed-through words that are options of `algo` (`cpo.max_kl=` reaches the
+    CPO cells only, `safety.*` the safe_ ones)."""
+    from shrl_jax.registry import foreign_key
+
+    return [w for w in passthrough if not foreign_key(w.partition("=")[0], algo)]
+
+
 def cell_args(env: str, algo: str, opts: dict, passthrough: list[str]) -> list[str]:
-    """The experiments.run words of one cell (passthrough words win).
+    """The experiments.run words of one cell (its passthrough words win).
 
     A cell's env steps are the algorithm's run default for the task (what
     `experiments.run env=.. algo=..` trains), times `budget`, rounded to a multiple of
@@ -121,7 +129,7 @@ def cell_args(env: str, algo: str, opts: dict, passthrough: list[str]) -> list[s
         steps = defaults.get("steps", RunConfig.steps) * opts["budget"]
         n = int(defaults.get("num_envs", RunConfig.num_envs))
         words.append(f"steps={max(n, int(round(steps / n)) * n)}")
-    return words + passthrough
+    return words + cell_words(algo, passthrough)
 
 
 def is_done(path: Path) -> bool:
@@ -870,9 +878,25 @@ def parse(argv: list[str]) -> tuple[dict, list[str]]:
         if word.partition("=")[0] in reserved:
             raise SystemExit(f"error: {word!r} is set per cell by the sweep; use the "
                              "sweep's own options (help)")
-    # Every passed-through word must be a valid run option: check it once here.
-    if rest:
-        run_cli.parse(rest)
+    # Every passed-through word must be an option of some cell's algorithm (a cell gets
+    # only those of its own: `cell_words`), and valid there: checked once here.
+    from shrl_jax.registry import foreign_key
+
+    algos = opts["algos"].split(",")
+    for word in rest:
+        key = word.partition("=")[0]
+        if all(foreign_key(key, a) for a in algos):
+            raise SystemExit(f"error: {key} is an option of no cell here "
+                             f"(algos={opts['algos']}): {foreign_key(key, algos[0])}")
+    from shrl_jax.registry import validate
+
+    for env in opts["envs"].split(","):
+        for algo in algos:
+            cfg, _, _ = run_cli.parse(cell_args(env, algo, opts, rest))
+            try:
+                validate(cfg)
+            except ValueError as e:
+                raise SystemExit(f"error: cell {env} {algo}: {e}") from None
     return opts, rest
 
 

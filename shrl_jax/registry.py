@@ -125,6 +125,42 @@ RunConfig.__doc__ = (
 )
 
 
+OPTIONAL_SECTIONS: tuple[str, ...] = (*ALGORITHMS, "safety")
+"""The RunConfig sections that only some algorithms read: each algorithm's own config,
+and the safety layer's (the safe_ algorithms')."""
+
+
+def sections_of(algo: str) -> tuple[str, ...]:
+    """The optional sections `algo` reads: its algorithm's config, and for a safe_
+    algorithm the safety layer's. The run's help, config.json and the CLI hold only
+    these (besides `RunSettings`' own fields)."""
+    name = get_algo(algo).name
+    return (name, "safety") if shield_lib.is_safe(algo) else (name,)
+
+
+def foreign_key(key: str, algo: str) -> str | None:
+    """Why the dotted `key` is not an option of `algo` (one line), or None if it is."""
+    section = key.partition(".")[0]
+    if "." not in key or section not in OPTIONAL_SECTIONS or section in sections_of(algo):
+        return None
+    if section == "safety":
+        return (f"{key} sets the safety layer, which algo={algo} does not have "
+                f"(its safe_ variant does: algo={shield_lib.SAFE_PREFIX}{algo})")
+    return (f"{key} is an option of {section}, not of algo={algo} (its options are "
+            f"{get_algo(algo).name}.*)")
+
+
+def config_dict(cfg) -> dict:
+    """`cfg` as config.json holds it: `configs.to_dict` without the sections its
+    algorithm does not read (`sections_of`); `configs.from_dict` fills them with their
+    defaults, so a config.json that holds every section (written before) reads the same."""
+    from shrl_jax import configs
+
+    own = sections_of(cfg.algo)
+    return {k: v for k, v in configs.to_dict(cfg).items()
+            if k not in OPTIONAL_SECTIONS or k in own}
+
+
 # Fields that say where and how a run is stored, not what is trained.
 RUN_CONTROL_FIELDS = ("out", "resume", "overwrite", "keep_checkpoints", "checkpoint_s",
                       "wandb", "wandb_project")

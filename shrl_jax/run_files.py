@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from shrl_jax import configs, loop
-from shrl_jax.registry import RunConfig
+from shrl_jax.registry import RunConfig, config_dict
 from shrl_jax.sharding import is_writer
 
 CSV_COLUMNS = (
@@ -220,7 +220,7 @@ def write_config(cfg: RunConfig, out_dir: Path) -> None:
     if is_writer():
         atomic_write(
             Path(out_dir) / "config.json",
-            json.dumps(configs.to_dict(cfg), indent=2) + "\n",
+            json.dumps(config_dict(cfg), indent=2) + "\n",
         )
 
 

@@ -371,6 +371,41 @@ def test_help_prints_the_resolved_config(capsys):
     assert "td3.hidden=32,32  # Hidden layer widths" in out
     assert "td3.tau=0.005  # Polyak rate" in out
     assert "coordinator=  # HOST:PORT of process 0" in out
+    # Only the run's own algorithm's options: no other algorithm's, no safety layer.
+    keys = {line.partition("=")[0] for line in out.splitlines() if "=" in line}
+    assert {k.partition(".")[0] for k in keys if "." in k} == {"td3"}
+    run_cli.main(["help", "algo=safe_trpo"])
+    keys = {line.partition("=")[0] for line in capsys.readouterr().out.splitlines()}
+    assert {k.partition(".")[0] for k in keys if "." in k} == {"trpo", "safety"}
+
+
+def test_another_algorithms_option_is_a_one_line_error():
+    for argv, words in (
+        (["algo=td3", "trpo.max_kl=0.1"],
+         "error: trpo.max_kl is an option of trpo, not of algo=td3 (its options are td3.*)"),
+        (["algo=hiro", "safety.layer=paper"],
+         "error: safety.layer sets the safety layer, which algo=hiro does not have (its "
+         "safe_ variant does: algo=safe_hiro)"),
+    ):
+        with pytest.raises(SystemExit) as e:
+            run_cli.parse(argv)
+        assert str(e.value) == words
+    assert run_cli.parse(["algo=safe_trpo_lag", "trpo_lag.cost_limit=5", "safety.kappa=1"])
+
+
+def test_config_json_holds_the_algorithms_own_sections_and_old_ones_still_load(tmp_path):
+    """config.json keeps RunSettings and only the sections the algorithm reads; one
+    written with every algorithm's section (as before) reads back the same config."""
+    from shrl_jax import configs
+    from shrl_jax.run_files import read_config, write_config
+
+    cfg = run_cli.parse(["algo=safe_cpo", "cpo.max_kl=0.002", "seeds=3"])[0]
+    write_config(cfg, tmp_path)
+    saved = json.loads((tmp_path / "config.json").read_text())
+    assert {"cpo", "safety"} <= set(saved) and not {"td3", "trpo", "hiro"} & set(saved)
+    assert read_config(tmp_path) == cfg
+    (tmp_path / "config.json").write_text(json.dumps(configs.to_dict(cfg)))
+    assert read_config(tmp_path) == cfg
 
 
 def test_resume_without_out_picks_the_latest_unfinished_default_run(

@@ -563,3 +563,17 @@ def test_the_claims_verdicts_follow_the_stated_tests():
     assert "budgets differ: 1,000 vs 4,000 env steps per seed" in text
     assert "- Ball Run: (cells missing)" in text
     assert "the performance drops drastically when constraining the TRPO model" in text
+
+
+def test_passed_through_options_reach_only_their_algorithms_cells():
+    opts = {"preset": "original", "seeds": 2, "seed": 0, "budget": 1.0}
+    words = ["cpo.max_kl=0.002", "safety.layer=paper", "num_envs=4"]
+    assert sweep.cell_args("ball_run", "cpo", opts, words)[-2:] == [
+        "cpo.max_kl=0.002", "num_envs=4"]
+    assert sweep.cell_args("ball_run", "safe_trpo", opts, words)[-2:] == [
+        "safety.layer=paper", "num_envs=4"]
+    assert sweep.parse(["algos=cpo,safe_trpo", *words])[1] == words
+    with pytest.raises(SystemExit, match="hiro.c is an option of no cell here"):
+        sweep.parse(["algos=cpo,safe_trpo", "hiro.c=5"])
+    with pytest.raises(SystemExit, match="cpo.max_kl must be positive"):
+        sweep.parse(["algos=cpo,trpo", "cpo.max_kl=0"])
