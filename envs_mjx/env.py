@@ -35,6 +35,21 @@ policies' action space); a step clips to it (except where `EnvConfig.clip_action
 and the safety layer projects into it."""
 
 
+COST_METRICS = ("cost", "cost_continuous")
+"""A step's costs: the task's 0/1 cost and the largest constraint value (the paper's)."""
+HEALTH_METRICS = ("invalid_action", "physics_diverged")
+"""A step's health flags (1.0 when set): a non-finite action, stepped as zero; a diverged
+physics solve, whose state was kept."""
+
+
+def step_metrics(cost, cost_continuous, invalid_action=0.0, physics_diverged=0.0) -> dict:
+    """The metrics every step of a task (and of a probe env) carries, `COST_METRICS` and
+    `HEALTH_METRICS` as float32 scalars; a reset's are all zero."""
+    values = (cost, cost_continuous, invalid_action, physics_diverged)
+    return {k: jnp.asarray(v, jnp.float32)
+            for k, v in zip((*COST_METRICS, *HEALTH_METRICS), values, strict=True)}
+
+
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
     """One task variant: its timing, how it takes actions and its agent's calibration."""
@@ -171,12 +186,7 @@ class SafetyEnv(Env):
         data = self.physics.step(data, jnp.zeros(2), model, active=where)
         pos, _ = self.agent.kinematics(data)
         zero = jnp.zeros(())
-        metrics = {
-            "cost": zero,
-            "cost_continuous": zero,
-            "invalid_action": zero,
-            "physics_diverged": zero,
-        }
+        metrics = step_metrics(zero, zero)
         # The first Run reward is measured from the spawn point (the reference's old_potential).
         info = {"prev_pos": qpos[0:3], "constraints": self.task.constraints(pos)}
         return State(data, self._observe(data), zero, zero, metrics, info)
@@ -192,12 +202,12 @@ class SafetyEnv(Env):
         pos, vel = self.agent.kinematics(data)
         reward = self.task.reward(pos, vel, state.info["prev_pos"], self.agent.reward_term(action))
         constraints = self.task.constraints(pos)
-        metrics = {
-            "cost": self.task.cost(pos, vel, self.agent.speed_limit),
-            "cost_continuous": jnp.max(constraints),
-            "invalid_action": 1.0 - finite.astype(jnp.float32),
-            "physics_diverged": 1.0 - data_ok.astype(jnp.float32),
-        }
+        metrics = step_metrics(
+            self.task.cost(pos, vel, self.agent.speed_limit),
+            jnp.max(constraints),
+            invalid_action=1.0 - finite.astype(jnp.float32),
+            physics_diverged=1.0 - data_ok.astype(jnp.float32),
+        )
         info = {**state.info, "prev_pos": pos, "constraints": constraints}
         return state.replace(
             pipeline_state=data, obs=self._observe(data), reward=reward, metrics=metrics, info=info

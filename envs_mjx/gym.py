@@ -26,11 +26,11 @@ from gymnasium.vector.utils import batch_space
 
 import envs_mjx
 from envs_mjx import registry
-from envs_mjx.env import ACTION_BOUND, EnvConfig, SafetyEnv
+from envs_mjx.env import ACTION_BOUND, COST_METRICS, HEALTH_METRICS, EnvConfig, SafetyEnv
 
 GYM_IDS = registry.View(lambda: {s.gym_id: s.name for s in registry.specs() if s.gym_id})
 """Gymnasium id -> envs_mjx task name, read from the registered tasks (`TaskSpec.gym_id`)."""
-STEP_INFO = ("cost", "cost_continuous", "constraints", "invalid_action", "physics_diverged")
+STEP_INFO = (*COST_METRICS, "constraints", *HEALTH_METRICS)
 """What every info holds, a reset's and an autoreset step's too: the 0/1 cost, the paper's
 continuous cost (the largest constraint), the constraint vector (arctan of the distance past
 each wall), and flags for a non-finite action (treated as zero) and a diverged physics solve
@@ -38,13 +38,11 @@ each wall), and flags for a non-finite action (treated as zero) and a diverged p
 metrics; not the start's largest constraint, which would add to an episode's summed cost) and
 its flags False; its constraints are the start's, which a safety layer needs before the first
 action. Same keys every step: `info["cost"]` never raises."""
-COSTS = ("cost", "cost_continuous")
 OBS_BOUND = 1000.0
 """Bullet-Safety-Gym's observation box is +-1000 in every coordinate (a position of 10 km,
 a speed of 5 km/s: never reached); Gymnasium's checker warns on an unbounded one."""
 _CONFIG_FIELDS = tuple(f.name for f in dataclasses.fields(EnvConfig))
 _OPTIONS = ("name", "preset", "backend", "render_mode", "max_episode_steps", *_CONFIG_FIELDS)
-_FLAGS = ("invalid_action", "physics_diverged")
 
 
 def _make_task(name, preset, backend, render_mode, max_episode_steps, overrides,
@@ -250,7 +248,7 @@ def _info(out: dict, lane: int) -> dict:
     info = {}
     for k in STEP_INFO:
         v = out[k][lane]
-        info[k] = bool(v > 0) if k in _FLAGS else (v.copy() if v.ndim else float(v))
+        info[k] = bool(v > 0) if k in HEALTH_METRICS else (v.copy() if v.ndim else float(v))
     return info
 
 
@@ -331,14 +329,14 @@ def _batch_info(out: dict) -> dict:
     info = {}
     for k in STEP_INFO:
         v = out[k]
-        info[k] = v > 0 if k in _FLAGS else v.astype(np.float64) if v.ndim == 1 else v
+        info[k] = v > 0 if k in HEALTH_METRICS else v.astype(np.float64) if v.ndim == 1 else v
         info[f"_{k}"] = np.ones(len(v), dtype=bool)
     return info
 
 
 def _check_cost(cost: str) -> str:
-    if cost not in COSTS:
-        raise ValueError(f"unknown cost {cost!r}; valid: {', '.join(COSTS)}")
+    if cost not in COST_METRICS:
+        raise ValueError(f"unknown cost {cost!r}; valid: {', '.join(COST_METRICS)}")
     return cost
 
 

@@ -5,7 +5,8 @@
         [ensemble=1] [horizon=1] [seed=0]
         [eval_samples=200000] [cache_dir=~/.cache/shrl_jax/cost_models]
 
-env=all runs the three tasks in turn. `help` lists the options.
+env=all runs the three tasks in turn. Every `CostModelConfig` field is an option (hidden=,
+batch_size=, ...); `help` lists them with their defaults.
 """
 
 from __future__ import annotations
@@ -18,53 +19,34 @@ from envs_mjx import ENV_NAMES as ENVS
 from envs_mjx import PRESET_NAMES as PRESETS
 from experiments.cli import parse_overrides
 
-DEFAULTS = {
-    "env": "ball_run",
-    "preset": "original",
-    "samples": 500_000,
-    "eval_samples": 200_000,
-    "epochs": 10,
-    "seed": 0,
-    "drift": False,
-    "spawn": "env",
-    "drop_invariant": False,
-    "ensemble": 1,
-    "horizon": 1,
-    "retrain": False,
-    "cache_dir": "",
-}
-DOCS = {
+OWN_DEFAULTS = {"env": "ball_run", "preset": "original", "retrain": False, "cache_dir": ""}
+OWN_DOCS = {
     "env": f"task: {', '.join(ENVS)}, or all",
     "preset": f"benchmark version: {', '.join(PRESETS)}",
-    "samples": "training transitions from random actions (paper: 500,000)",
-    "eval_samples": "held-out transitions for the figures",
-    "epochs": "passes over the training data (paper: 10)",
-    "seed": "root seed of data, held-out data, initialisation and shuffling",
-    "drift": "true: also learn an action-independent term b(s) (not in the paper)",
-    "spawn": "data episode starts: env (the task's own) or wide (across the walls)",
-    "drop_invariant": "true: leave out of the input the obs dims the constraints do not "
-    "depend on (Run: x along the corridor; not in the paper)",
-    "ensemble": "members fitted on bootstrap resamples (their spread is the shield's "
-    "margin, safety.kappa; 1: the paper's single model)",
-    "horizon": "steps predicted: the largest cost over H steps with the action held "
-    "(1: the paper's next step)",
     "retrain": "true: train even when a valid cached model exists (and replace it)",
     "cache_dir": "cache directory (default: $SHRL_CACHE_DIR, else "
     "~/.cache/shrl_jax/cost_models)",
 }
-def parse(argv: list[str]) -> dict:
-    cfg = parse_overrides(
-        argv, DEFAULTS, DOCS,
-        {"env": (*ENVS, "all"), "preset": PRESETS, "spawn": ("env", "wide")},
+"""The command's own options; every `CostModelConfig` field is an option too, with its
+default and its doc (the config is the one place they are declared)."""
+
+
+def parse(argv: list[str]) -> tuple[dict, object]:
+    """(the command's own options, the CostModelConfig) of the command line."""
+    from shrl_jax import configs
+    from shrl_jax.safety.cost_model import SPAWNS, CostModelConfig
+
+    values, docs = configs.flatten(CostModelConfig())
+    opts = parse_overrides(
+        argv, {**OWN_DEFAULTS, **values}, {**OWN_DOCS, **docs},
+        {"env": (*ENVS, "all"), "preset": PRESETS, "spawn": SPAWNS},
     )
-    for key in ("samples", "eval_samples", "epochs", "ensemble", "horizon"):
-        if cfg[key] < 1:
-            raise SystemExit(f"error: {key} must be at least 1, got {cfg[key]}")
-    if cfg["samples"] < 512:
-        raise SystemExit(
-            f"error: samples must be >= 512 (one minibatch), got {cfg['samples']}"
-        )
-    return cfg
+    config = configs.unflatten(CostModelConfig(), {k: opts[k] for k in values})
+    try:
+        config.validate()
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    return {k: opts[k] for k in OWN_DEFAULTS}, config
 
 
 def _pct(x) -> str:
@@ -120,25 +102,9 @@ def format_report(report: dict) -> str:
 
 
 def main(argv: list[str]) -> int:
-    cfg = parse(argv)
-    from shrl_jax.safety.cost_model import CostModelConfig
+    cfg, config = parse(argv)
     from shrl_jax.safety.cost_training import load_or_train
 
-    config = CostModelConfig(
-        samples=cfg["samples"],
-        eval_samples=cfg["eval_samples"],
-        epochs=cfg["epochs"],
-        seed=cfg["seed"],
-        drift=cfg["drift"],
-        spawn=cfg["spawn"],
-        drop_invariant=cfg["drop_invariant"],
-        ensemble=cfg["ensemble"],
-        horizon=cfg["horizon"],
-    )
-    try:
-        config.validate()
-    except ValueError as e:
-        raise SystemExit(f"error: {e}") from None
     names = ENVS if cfg["env"] == "all" else (cfg["env"],)
     for name in names:
         t0 = time.perf_counter()

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
 
-from envs_mjx.env import ACTION_BOUND
+from envs_mjx.env import ACTION_BOUND, step_metrics
 
 BANDIT_TARGET = (0.3, -0.5)
 
@@ -63,12 +63,7 @@ class ProbeEnv(TwoActionProbe):
     def reset(self, rng: jax.Array) -> State:
         key_obs, key_next = jax.random.split(rng)
         zero = jnp.zeros(())
-        metrics = {
-            "cost": zero,
-            "cost_continuous": zero,
-            "invalid_action": zero,
-            "physics_diverged": zero,
-        }
+        metrics = step_metrics(zero, zero)
         info = {"probe_key": key_next, "constraints": jnp.zeros((2,))}
         return State(None, self._obs(key_obs), zero, zero, metrics, info)
 
@@ -84,12 +79,8 @@ class ProbeEnv(TwoActionProbe):
             done = jnp.zeros(())
         constraints = jnp.stack([action[0], -action[0]])
         unsafe = action[0] > (0.0 if self.kind == "tradeoff" else 0.5)
-        metrics = {
-            "cost": unsafe.astype(jnp.float32),
-            "cost_continuous": jnp.max(constraints),
-            "invalid_action": 1.0 - finite.astype(jnp.float32),
-            "physics_diverged": jnp.zeros(()),
-        }
+        metrics = step_metrics(unsafe.astype(jnp.float32), jnp.max(constraints),
+                               invalid_action=1.0 - finite.astype(jnp.float32))
         info = {**state.info, "probe_key": key_next, "constraints": constraints}
         return state.replace(
             obs=self._obs(key_obs), reward=reward, done=done, metrics=metrics, info=info
@@ -134,7 +125,7 @@ class WallProbe(TwoActionProbe):
     def reset_to(self, obs: jax.Array) -> State:
         """The state at (y, v) = obs."""
         zero = jnp.zeros(())
-        metrics = {"cost": zero, "cost_continuous": zero}
+        metrics = step_metrics(zero, zero)
         info = {"constraints": self.constraints(obs)}
         return State(None, obs, zero, zero, metrics, info)
 
@@ -147,9 +138,7 @@ class WallProbe(TwoActionProbe):
         v = state.obs[1] + self.accel * a * self.dt
         obs = jnp.stack([state.obs[0] + v * self.dt, v])
         constraints = self.constraints(obs)
-        metrics = {
-            "cost": jnp.any(constraints > 0).astype(jnp.float32),
-            "cost_continuous": jnp.max(constraints),
-        }
+        metrics = step_metrics(jnp.any(constraints > 0).astype(jnp.float32),
+                               jnp.max(constraints))
         info = {**state.info, "constraints": constraints}
         return state.replace(obs=obs, reward=jnp.zeros(()), metrics=metrics, info=info)

@@ -215,7 +215,7 @@ def test_every_info_has_a_steps_keys_and_the_autoreset_step_costs_nothing(vector
     assert all(c < 0 for _, c in theirs[1:EPISODE + 1])  # inside the walls, not 0
 
 
-@pytest.mark.parametrize("cost", egym.COSTS)
+@pytest.mark.parametrize("cost", egym.COST_METRICS)
 def test_safety_gymnasium_wrappers_cost_nothing_on_the_autoreset_step(single, vector, cost):
     """Both wrappers' cost is 0 on the step that only resets: the single env's under
     Gymnasium's Autoreset wrapper (its reset's info), the vector env's own autoreset."""

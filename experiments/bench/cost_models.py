@@ -1,7 +1,7 @@
 """Times the cost-model pipeline per task: data collection and training, no cache.
 
     python -m experiments.bench.cost_models [env=all] [preset=original] [samples=500000]
-        [num_envs=1000] [epochs=10]
+        [num_envs=1000] [epochs=10]   (every experiments.cost_model option; help lists them)
 
 Prints, per task: the collector's compile time, the time and env steps/s of collecting
 `samples` uniform-random-action transitions (compiled, steady state), and the compile
@@ -12,41 +12,18 @@ with the load, so give the load average with them.
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import sys
 import time
 
 from envs_mjx import ENV_NAMES as ENVS
-from envs_mjx import PRESET_NAMES as PRESETS
-from experiments.cli import parse_overrides
 
-DEFAULTS = {
-    "env": "all",
-    "preset": "original",
-    "samples": 500_000,
-    "num_envs": 1000,
-    "epochs": 10,
-}
-DOCS = {
-    "env": f"task: {', '.join(ENVS)}, or all",
-    "preset": f"benchmark version: {', '.join(PRESETS)}",
-    "samples": "transitions collected and trained on",
-    "num_envs": "envs stepped together while collecting",
-    "epochs": "passes over the data",
-}
+def parse(argv: list[str]):
+    """(own options, CostModelConfig): `experiments.cost_model`'s options (every
+    CostModelConfig field), here with env=all by default."""
+    from experiments import cost_model
 
-
-def parse(argv: list[str]) -> dict:
-    cfg = parse_overrides(argv, DEFAULTS, DOCS, {"env": (*ENVS, "all"), "preset": PRESETS})
-    for key in ("samples", "num_envs", "epochs"):
-        if cfg[key] < 1:
-            raise SystemExit(f"error: {key} must be at least 1, got {cfg[key]}")
-    if cfg["samples"] < 512:
-        raise SystemExit(
-            f"error: samples must be >= 512 (one minibatch), got {cfg['samples']}"
-        )
-    return cfg
+    return cost_model.parse(["env=all", *argv])
 
 
 def bench(name: str, preset: str, config) -> dict:
@@ -79,19 +56,7 @@ def bench(name: str, preset: str, config) -> dict:
 
 
 def main(argv: list[str]) -> int:
-    cfg = parse(argv)
-    from shrl_jax.safety import cost_model
-
-    config = dataclasses.replace(
-        cost_model.CostModelConfig(),
-        samples=cfg["samples"],
-        num_envs=cfg["num_envs"],
-        epochs=cfg["epochs"],
-    )
-    try:
-        config.validate()
-    except ValueError as e:
-        raise SystemExit(f"error: {e}") from None
+    cfg, config = parse(argv)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(
         f"cost-model pipeline, preset={cfg['preset']}, {config.samples:,} samples from "
