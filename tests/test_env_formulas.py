@@ -56,7 +56,8 @@ def test_run_reward_cost_by_hand():
 @pytest.mark.parametrize("task_name", envs_mjx.ENV_NAMES)
 def test_formulas_reproduce_reference_rewards_and_costs(task_name, preset):
     """Both versions: the original's tasks score as 1.4.0's (the same code in both sources)."""
-    agent, task = envs_mjx.TASKS[task_name]
+    spec = envs_mjx.get_task(task_name)
+    agent, task = spec.agent, spec.task
     files = sequence_files(task_name, preset)
     assert files, f"no reference recordings for {preset}"
     for f in files:
