@@ -133,19 +133,14 @@ def _fail(msg: str) -> int:
     return 1
 
 
-def evaluate_run(out: Path, episodes: int, seed: int, eval_seed: int, video: bool,
-                 width: int, height: int, log=print, video_format: str = "mp4") -> dict:
-    """Evaluates the run in `out` and writes eval.json (see the module doc)."""
+def trained_policy(cfg, out: Path, seed: int, log=print):
+    """(the run, the deterministic policy of its trained seed `seed` (-1: its first) at
+    the latest checkpoint, that seed, the checkpoint's trainer step)."""
     import jax
 
-    from shrl_jax.evaluation import evaluate
     from shrl_jax.registry import get_algo
-    from shrl_jax.run_files import atomic_write, read_config
     from shrl_jax.runner import Run
 
-    if video:
-        check_video_writer(video_format, width, height)
-    cfg = read_config(out)
     seeds = list(range(cfg.seed, cfg.seed + cfg.seeds))
     seed = seeds[0] if seed < 0 else seed
     if seed not in seeds:
@@ -154,7 +149,21 @@ def evaluate_run(out: Path, episodes: int, seed: int, eval_seed: int, video: boo
     run = Run(cfg, out, log=log)
     states, t = run.load_latest()
     one = jax.tree.map(lambda x: x[seeds.index(seed)], states)
-    policy = get_algo(cfg.algo).policy(run.trainer.algo, one)
+    return run, get_algo(cfg.algo).policy(run.trainer.algo, one), seed, t
+
+
+def evaluate_run(out: Path, episodes: int, seed: int, eval_seed: int, video: bool,
+                 width: int, height: int, log=print, video_format: str = "mp4") -> dict:
+    """Evaluates the run in `out` and writes eval.json (see the module doc)."""
+    import jax
+
+    from shrl_jax.evaluation import evaluate
+    from shrl_jax.run_files import atomic_write, read_config
+
+    if video:
+        check_video_writer(video_format, width, height)
+    cfg = read_config(out)
+    run, policy, seed, t = trained_policy(cfg, out, seed, log)
     keys = jax.random.split(jax.random.key(eval_seed), episodes)
     result = jax.jit(
         lambda k: evaluate(run.env, policy, run.shield, k, record_qpos=video)
@@ -205,9 +214,7 @@ def evaluate_on_reference(out: Path, episodes: int, seed: int, eval_seed: int,
     import jax
 
     from experiments import reference_env
-    from shrl_jax.registry import get_algo
     from shrl_jax.run_files import atomic_write, read_config
-    from shrl_jax.runner import Run
     from shrl_jax.safety.shield import SAFE_PREFIX
 
     cfg = read_config(out)
@@ -222,30 +229,26 @@ def evaluate_on_reference(out: Path, episodes: int, seed: int, eval_seed: int,
     except ImportError as e:
         raise ValueError(f"reference=true needs the pybullet benchmark: make reference "
                          f"({e})") from None
-    seeds = list(range(cfg.seed, cfg.seed + cfg.seeds))
-    seed = seeds[0] if seed < 0 else seed
-    if seed not in seeds:
-        raise ValueError(f"seed {seed} was not trained in {out}; valid: "
-                         f"{', '.join(map(str, seeds))}")
-    run = Run(cfg, out, log=log)
-    states, t = run.load_latest()
-    one = jax.tree.map(lambda x: x[seeds.index(seed)], states)
-    policy = get_algo(cfg.algo).policy(run.trainer.algo, one)
+    run, policy, seed, t = trained_policy(cfg, out, seed, log)
     act = jax.jit(lambda pc, obs: policy.act(pc, obs))
     limit = jax.jit(run.env.limit_action)
-    carry = {}
 
-    def act_np(obs):
-        o = jax.numpy.asarray(obs, jax.numpy.float32)
-        if "pc" not in carry or carry.get("new", True):
-            carry["pc"], carry["new"] = policy.init(o), False
-        raw, carry["pc"] = act(carry["pc"], o)
-        return np.asarray(limit(raw), np.float64)
+    def episode_policy():
+        """act(obs) for one episode: its policy carry (HIRO's goal) starts afresh."""
+        carry = []
+
+        def act_np(obs):
+            o = jax.numpy.asarray(obs, jax.numpy.float32)
+            pc = carry.pop() if carry else policy.init(o)
+            raw, pc = act(pc, o)
+            carry.append(pc)
+            return np.asarray(limit(raw), np.float64)
+
+        return act_np
 
     per_episode = {"return": [], "cost": [], "length": [], "mean_abs_action": []}
     for i in range(episodes):
-        carry["new"] = True  # a fresh policy carry per episode (HIRO's goal)
-        res = reference_env.run_policy(reference_env.TASK_IDS[cfg.env], act_np, 1,
+        res = reference_env.run_policy(reference_env.TASK_IDS[cfg.env], episode_policy(), 1,
                                        eval_seed + i, version=cfg.preset)
         for k in per_episode:
             per_episode[k] += res[k]
