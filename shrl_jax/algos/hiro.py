@@ -36,6 +36,7 @@ measurements: docs/results.md ("HIRO's defaults").
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import TYPE_CHECKING, Any, NamedTuple
 
@@ -248,15 +249,29 @@ def high_capacity(loop: LoopConfig, h: HIROConfig, episode_length: int) -> int:
     return max(loop.num_envs, min(h.high.buffer_size, full))
 
 
+class _Run(NamedTuple):
+    """What every step of one HIRO run shares: the levels, the training env, the
+    shield and the sizes and warm-up lengths (in trainer steps)."""
+
+    algo: HIRO
+    venv: Any
+    shield: Any
+    n_envs: int
+    obs_size: int
+    act_size: int
+    low_obs_size: int
+    warm_low: int
+    warm_high: int
+    low_slots: int
+    high_slots: int
+
+
 def make_train(loop: LoopConfig, h: HIROConfig, env, shield: Shield) -> Trainer:
     """HIRO (and safe-HIRO with an enabled shield): pure per-seed functions of a run."""
-    k, c = GOAL_DIMS, h.c
     obs_size, act_size = env.observation_size, env.action_size
-    if obs_size < k:
-        raise ValueError(f"HIRO needs obs with at least {k} dims, got {obs_size}")
-    venv = wrap_for_training(env)
-    low_obs_size = obs_size + (k if h.low_sees_xy else 0)
-    low = TD3(h.low, low_obs_size, act_size)
+    if obs_size < GOAL_DIMS:
+        raise ValueError(f"HIRO needs obs with at least {GOAL_DIMS} dims, got {obs_size}")
+    low_obs_size = obs_size + (GOAL_DIMS if h.low_sees_xy else 0)
     # Box goals: the high level acts within +-goal_range. Disc and polar goals: within
     # the unit box, which `algo.goal` maps onto the disc (its critic sees that action).
     bound = h.goal_range if h.goal_shape == "box" else 1.0
@@ -266,269 +281,331 @@ def make_train(loop: LoopConfig, h: HIROConfig, env, shield: Shield) -> Trainer:
             raise ValueError("hiro.high_sees_invariant=false needs a task that names its "
                              "invariant observation dims (envs_mjx tasks)")
         ignored = tuple(env.invariant_obs)
-    high = TD3(h.high, obs_size, k, low=-bound, high=bound, ignored_inputs=ignored)
-    algo = HIRO(low=low, high=high, cfg=h)
-    n_envs = loop.num_envs
-    total = loop.iterations
-    warm_low = math.ceil(h.low.warmup_steps / n_envs)
-    warm_high = math.ceil(h.high.warmup_steps / n_envs)
-    high_windows = high_capacity(loop, h, env.episode_length)
+    algo = HIRO(
+        low=TD3(h.low, low_obs_size, act_size),
+        high=TD3(h.high, obs_size, GOAL_DIMS, low=-bound, high=bound, ignored_inputs=ignored),
+        cfg=h,
+    )
+    run = _Run(
+        algo=algo,
+        venv=wrap_for_training(env),
+        shield=shield,
+        n_envs=loop.num_envs,
+        obs_size=obs_size,
+        act_size=act_size,
+        low_obs_size=low_obs_size,
+        warm_low=math.ceil(h.low.warmup_steps / loop.num_envs),
+        warm_high=math.ceil(h.high.warmup_steps / loop.num_envs),
+        low_slots=low_capacity(loop, h),
+        high_slots=high_capacity(loop, h, env.episode_length),
+    )
+    return make_loop(
+        loop,
+        algo,
+        functools.partial(_init, run),
+        functools.partial(_real_step, run),
+        loop.iterations,
+    )
 
-    def init(key: jax.Array) -> HIROState:
-        k_env, k_low, k_high, k_goal, k_loop = jax.random.split(key, 5)
-        env_state = venv.reset(jax.random.split(k_env, n_envs))
-        obs = jnp.zeros((obs_size,))
-        lo = jnp.zeros((low_obs_size,))
-        zero = jnp.zeros(())
-        low_example = Transition(lo, jnp.zeros((act_size,)), zero, lo, zero)
-        high_example = HighTransition(
-            obs=obs,
-            goal=jnp.zeros((k,)),
-            reward=jnp.zeros(()),
-            next_obs=obs,
-            terminal=jnp.zeros(()),
-            states=jnp.zeros((c, obs_size)),
-            actions=jnp.zeros((c, act_size)),
-            length=jnp.zeros((), jnp.int32),
-        )
-        # The first goal of every env is drawn at reset (uniform: warm-up).
-        goal = algo.goal(high.random_action(k_goal, (n_envs,)))
-        window = Window(
-            obs=env_state.obs,
-            goal=goal,
-            reward=jnp.zeros((n_envs,)),
-            states=jnp.zeros((n_envs, c, obs_size)),
-            actions=jnp.zeros((n_envs, c, act_size)),
-            count=jnp.zeros((n_envs,), jnp.int32),
-        )
-        return HIROState(
-            env=env_state,
-            low=low.init(k_low),
-            high=high.init(k_high),
-            low_buffer=replay.init(low_example, low_capacity(loop, h)),
-            high_buffer=replay.init(high_example, high_windows),
-            goal=goal,
-            window=window,
-            key=k_loop,
-        )
 
-    def learn_low(agent, buffer, key, t):
-        # LOW UPDATES: every trainer step; the actor delay counts global updates.
-        agent, m = replay_updates(low, agent, buffer, key, t * h.low.updates_per_step)
-        return agent, {
-            "loss/critic_low": m["loss/critic"],
-            "loss/actor_low": m["loss/actor"],
-            "train/q_low": m["train/q_mean"],
-            "train/updates_low": jnp.ones((), jnp.float32),
-        }
+def _init(run: _Run, key: jax.Array) -> HIROState:
+    """One seed's start: reset envs, fresh levels, empty buffers, a random first goal."""
+    algo, h, n = run.algo, run.algo.cfg, run.n_envs
+    k_env, k_low, k_high, k_goal, k_loop = jax.random.split(key, 5)
+    env_state = run.venv.reset(jax.random.split(k_env, n))
+    obs = jnp.zeros((run.obs_size,))
+    lo = jnp.zeros((run.low_obs_size,))
+    zero = jnp.zeros(())
+    low_example = Transition(lo, jnp.zeros((run.act_size,)), zero, lo, zero)
+    high_example = HighTransition(
+        obs=obs,
+        goal=jnp.zeros((GOAL_DIMS,)),
+        reward=jnp.zeros(()),
+        next_obs=obs,
+        terminal=jnp.zeros(()),
+        states=jnp.zeros((h.c, run.obs_size)),
+        actions=jnp.zeros((h.c, run.act_size)),
+        length=jnp.zeros((), jnp.int32),
+    )
+    # The first goal of every env is drawn at reset (uniform: warm-up).
+    goal = algo.goal(algo.high.random_action(k_goal, (n,)))
+    window = Window(
+        obs=env_state.obs,
+        goal=goal,
+        reward=jnp.zeros((n,)),
+        states=jnp.zeros((n, h.c, run.obs_size)),
+        actions=jnp.zeros((n, h.c, run.act_size)),
+        count=jnp.zeros((n,), jnp.int32),
+    )
+    return HIROState(
+        env=env_state,
+        low=algo.low.init(k_low),
+        high=algo.high.init(k_high),
+        low_buffer=replay.init(low_example, run.low_slots),
+        high_buffer=replay.init(high_example, run.high_slots),
+        goal=goal,
+        window=window,
+        key=k_loop,
+    )
 
-    def learn_high(agent, low_params, buffer, key, t):
-        # HIGH UPDATES: every c trainer steps, each on a freshly relabelled batch.
-        n_upd = h.high.updates_per_step
 
-        def one(carry, j):
-            agent, key = carry
-            key, k_sample, k_relabel, k_update = jax.random.split(key, 4)
-            batch = replay.sample(buffer, k_sample, h.high.batch_size)
-            if h.relabel:
-                goal, best = relabel(
-                    lambda s, g: algo.low_action(low_params, s, g),
-                    batch,
-                    k_relabel,
-                    h.goal_range,
-                    h.relabel_candidates,
-                    h.relabel_std,
-                    h.goal_shape,
-                )
-            else:
-                goal, best = batch.goal, jnp.zeros(batch.goal.shape[:1], jnp.int32)
-            action = action_from_goal(goal, h.goal_shape, h.goal_range)
-            tr = Transition(
-                batch.obs, action, batch.reward, batch.next_obs, batch.terminal
+_LOW_METRICS = ("loss/critic_low", "loss/actor_low", "train/q_low", "train/updates_low")
+_HIGH_METRICS = (
+    "loss/critic_high",
+    "loss/actor_high",
+    "train/q_high",
+    "train/updates_high",
+    "hiro/relabel_original_high",
+    "hiro/relabel_diff_high",
+)
+
+
+def _learn_low(run: _Run, agent: TD3State, buffer, key, t):
+    """One seed's low-level updates of a trainer step (the actor delay counts global
+    updates)."""
+    h = run.algo.cfg
+    agent, m = replay_updates(run.algo.low, agent, buffer, key, t * h.low.updates_per_step)
+    return agent, {
+        "loss/critic_low": m["loss/critic"],
+        "loss/actor_low": m["loss/actor"],
+        "train/q_low": m["train/q_mean"],
+        "train/updates_low": jnp.ones((), jnp.float32),
+    }
+
+
+def _learn_high(run: _Run, agent: TD3State, low_params, buffer, key, t):
+    """One seed's high-level updates (every c trainer steps), each on a freshly
+    relabelled batch."""
+    algo, h = run.algo, run.algo.cfg
+    n_upd = h.high.updates_per_step
+
+    def one(carry, j):
+        agent, key = carry
+        key, k_sample, k_relabel, k_update = jax.random.split(key, 4)
+        batch = replay.sample(buffer, k_sample, h.high.batch_size)
+        if h.relabel:
+            goal, best = relabel(
+                lambda s, g: algo.low_action(low_params, s, g),
+                batch,
+                k_relabel,
+                h.goal_range,
+                h.relabel_candidates,
+                h.relabel_std,
+                h.goal_shape,
             )
-            index = (t // c) * n_upd + j
-            delayed = index % h.high.policy_delay == 0
-            agent, m = high.update(agent, tr, k_update, delayed)
-            m["relabel_original"] = jnp.mean(best == 0)
-            m["relabel_diff"] = jnp.mean(best == 1)
-            return (agent, key), m
+        else:
+            goal, best = batch.goal, jnp.zeros(batch.goal.shape[:1], jnp.int32)
+        action = action_from_goal(goal, h.goal_shape, h.goal_range)
+        tr = Transition(batch.obs, action, batch.reward, batch.next_obs, batch.terminal)
+        index = (t // h.c) * n_upd + j
+        delayed = index % h.high.policy_delay == 0
+        agent, m = algo.high.update(agent, tr, k_update, delayed)
+        m["relabel_original"] = jnp.mean(best == 0)
+        m["relabel_diff"] = jnp.mean(best == 1)
+        return (agent, key), m
 
-        (agent, _), m = jax.lax.scan(one, (agent, key), jnp.arange(n_upd))
-        return agent, {
-            "loss/critic_high": jnp.mean(m["loss/critic"]),
-            "loss/actor_high": mean_actor_loss(m["loss/actor"], m["train/actor_updated"]),
-            "train/q_high": jnp.mean(m["train/q_mean"]),
-            "train/updates_high": jnp.ones((), jnp.float32),
-            "hiro/relabel_original_high": jnp.mean(m["relabel_original"]),
-            "hiro/relabel_diff_high": jnp.mean(m["relabel_diff"]),
-        }
+    (agent, _), m = jax.lax.scan(one, (agent, key), jnp.arange(n_upd))
+    return agent, {
+        "loss/critic_high": jnp.mean(m["loss/critic"]),
+        "loss/actor_high": mean_actor_loss(m["loss/actor"], m["train/actor_updated"]),
+        "train/q_high": jnp.mean(m["train/q_mean"]),
+        "train/updates_high": jnp.ones((), jnp.float32),
+        "hiro/relabel_original_high": jnp.mean(m["relabel_original"]),
+        "hiro/relabel_diff_high": jnp.mean(m["relabel_diff"]),
+    }
 
-    def record(s: HIROState, raw, correction, nxt, new_goal):
-        """One seed: the low transitions, the windows' bookkeeping and the goals."""
-        obs, goal, w = s.env.obs, s.goal, s.window
-        true_next = nxt.info["final_obs"]
-        done = nxt.done
-        terminal = done * (1.0 - nxt.info["truncation"])
-        # LOW TRANSITIONS: raw action, intrinsic reward, next goal by the transition.
-        next_goal = goal_transition(obs, goal, true_next)
-        r_low = h.low_reward_scale * intrinsic_reward(obs, goal, true_next)
-        low_buffer = replay.add(
-            s.low_buffer,
-            Transition(
-                low_observation(obs, goal, h.low_sees_xy),
-                raw,
-                r_low,
-                low_observation(true_next, next_goal, h.low_sees_xy),
-                terminal,
-            ),
-        )
-        # WINDOWS: append this step; a window ends after c steps or with the episode.
-        slot = (jnp.arange(c) == w.count[:, None])[..., None]  # [n, c, 1]
-        states = jnp.where(slot, obs[:, None], w.states)
-        actions = jnp.where(slot, raw[:, None], w.actions)
-        step_r = nxt.reward - h.eta * correction
-        reward = w.reward + step_r
-        count = w.count + 1
-        ended = (count >= c) | (done > 0)
-        high_r = h.high_reward_scale * reward
-        high_buffer = replay.add_masked(
-            s.high_buffer,
-            HighTransition(
-                obs=w.obs,
-                goal=w.goal,
-                reward=high_r,
-                next_obs=true_next,
-                terminal=terminal,
-                states=states,
-                actions=actions,
-                length=count,
-            ),
-            ended,
-        )
-        # GOALS: a fresh one where a window ended (the restart's obs at an episode end),
-        # else the goal transition (nxt.obs is the true next obs there).
-        goal_next = jnp.where(ended[:, None], new_goal, next_goal)
-        e = ended[:, None]
-        window = Window(
-            obs=jnp.where(e, nxt.obs, w.obs),
-            goal=jnp.where(e, new_goal, w.goal),
-            reward=jnp.where(ended, 0.0, reward),
+
+def _store_low(h: HIROConfig, buffer, obs, goal, raw, true_next, terminal):
+    """One seed's low transitions: the raw action, the intrinsic reward and the next
+    goal by the goal transition. Returns the buffer, that next goal and the reward."""
+    next_goal = goal_transition(obs, goal, true_next)
+    r_low = h.low_reward_scale * intrinsic_reward(obs, goal, true_next)
+    buffer = replay.add(
+        buffer,
+        Transition(
+            low_observation(obs, goal, h.low_sees_xy),
+            raw,
+            r_low,
+            low_observation(true_next, next_goal, h.low_sees_xy),
+            terminal,
+        ),
+    )
+    return buffer, next_goal, r_low
+
+
+def _advance_windows(h: HIROConfig, buffer, w: Window, obs, raw, step_r, nxt, true_next,
+                     terminal, new_goal):
+    """One seed's windows after a step: append it; a window that ends (after c steps
+    or with its episode) goes to the high buffer and restarts from nxt.obs (the
+    restart's obs at an episode end) with the fresh goal. Returns the buffer, the
+    windows and which ended."""
+    slot = (jnp.arange(h.c) == w.count[:, None])[..., None]  # [n, c, 1]
+    states = jnp.where(slot, obs[:, None], w.states)
+    actions = jnp.where(slot, raw[:, None], w.actions)
+    reward = w.reward + step_r
+    count = w.count + 1
+    ended = (count >= h.c) | (nxt.done > 0)
+    buffer = replay.add_masked(
+        buffer,
+        HighTransition(
+            obs=w.obs,
+            goal=w.goal,
+            reward=h.high_reward_scale * reward,
+            next_obs=true_next,
+            terminal=terminal,
             states=states,
             actions=actions,
-            count=jnp.where(ended, 0, count),
-        )
-        n_ended = jnp.sum(ended)
-        at_bound = (jnp.abs(new_goal) >= 0.99 * h.goal_range).astype(jnp.float32)
-        on_edge = (  # on the goal set's boundary: a box face, the disc's circle
-            jnp.max(at_bound, axis=-1)
-            if h.goal_shape == "box"
-            else jnp.linalg.norm(new_goal, axis=-1) >= 0.99 * h.goal_range
-        )
-        metrics = {
-            "hiro/goal_distance": -jnp.mean(r_low) / h.low_reward_scale,
-            # The window reward at this step's rate: its mean over steps is the mean
-            # reward of a full window (a per-window value would read 0 on most steps).
-            "hiro/high_reward": h.high_reward_scale * c * jnp.mean(step_r),
-            "hiro/windows": n_ended.astype(jnp.float32),
-            "hiro/goal_norm": jnp.mean(jnp.linalg.norm(goal, axis=-1)),
-            # Per goal dim (x: along Run's corridor, y: across it), and the fresh goals
-            # with |g_i| within 1% of goal_range and on the goal set's boundary (summed
-            # over this step's windows: divide by hiro/windows for the fraction).
-            "hiro/goal_x": jnp.mean(goal[:, 0]),
-            "hiro/goal_y_abs": jnp.mean(jnp.abs(goal[:, 1])),
-            "hiro/new_goal_x_at_bound": jnp.sum(ended * at_bound[:, 0]),
-            "hiro/new_goal_y_at_bound": jnp.sum(ended * at_bound[:, 1]),
-            "hiro/new_goal_on_edge": jnp.sum(ended * on_edge),
-            # How well the low level follows: cos(goal, this step's xy displacement).
-            "hiro/goal_alignment": jnp.mean(
-                _cosine(goal, true_next[:, :k] - obs[:, :k])
-            ),
-        }
-        return low_buffer, high_buffer, goal_next, window, metrics
+            length=count,
+        ),
+        ended,
+    )
+    e = ended[:, None]
+    window = Window(
+        obs=jnp.where(e, nxt.obs, w.obs),
+        goal=jnp.where(e, new_goal, w.goal),
+        reward=jnp.where(ended, 0.0, reward),
+        states=states,
+        actions=actions,
+        count=jnp.where(ended, 0, count),
+    )
+    return buffer, window, ended
 
-    def real_step(s: HIROState, t: jax.Array) -> tuple[HIROState, dict]:
-        n_seeds = s.key.shape[0]
-        keys = jax.vmap(lambda key: jax.random.split(key, 5))(s.key)
-        key, k_act, k_goal, k_low, k_high = (keys[:, i] for i in range(5))
-        obs = s.env.obs  # [seed, env, O]
-        # ACT (low level): uniform random during warm-up, then mu_lo(s, g) plus noise.
-        raw = jax.lax.cond(
-            t < warm_low,
-            lambda kk: jax.vmap(lambda q: low.random_action(q, (n_envs,)))(kk),
-            lambda kk: jax.vmap(
-                lambda a, o, g, q: low.explore(
-                    a, low_observation(o, g, h.low_sees_xy), q
-                )
-            )(s.low, obs, s.goal, kk),
-            k_act,
-        )
-        # SAFETY LAYER (safe-HIRO): execute a*, keep the raw a for learning.
-        executed, correction, safety_m = shield.apply(
-            obs, s.env.info["constraints"], raw
-        )
-        # ENV STEP. done = 1 on an episode's last step; obs is then the restart and
-        # info["final_obs"] the true next observation.
-        nxt = step_envs(venv, s.env, executed)
-        # The high level's next goals, used where a window ends (incl. at a restart).
-        new_goal = algo.goal(
-            jax.lax.cond(
-                t < warm_high,
-                lambda kk: jax.vmap(lambda q: high.random_action(q, (n_envs,)))(kk),
-                lambda kk: jax.vmap(high.explore)(s.high, nxt.obs, kk),
-                k_goal,
-            )
-        )
-        low_buffer, high_buffer, goal, window, hiro_m = jax.vmap(record)(
-            s, raw, correction, nxt, new_goal
-        )
-        zeros = lambda names: {n: jnp.zeros((n_seeds,)) for n in names}
-        low_names = (
-            "loss/critic_low",
-            "loss/actor_low",
-            "train/q_low",
-            "train/updates_low",
-        )
-        agent_low, low_m = jax.lax.cond(
-            t >= warm_low,
-            lambda a, b, kk: jax.vmap(learn_low, in_axes=(0, 0, 0, None))(a, b, kk, t),
-            lambda a, b, kk: (a, zeros(low_names)),
-            s.low,
-            low_buffer,
-            k_low,
-        )
-        high_names = (
-            "loss/critic_high",
-            "loss/actor_high",
-            "train/q_high",
-            "train/updates_high",
-            "hiro/relabel_original_high",
-            "hiro/relabel_diff_high",
-        )
-        agent_high, high_m = jax.lax.cond(
-            (t >= warm_high) & (t % c == c - 1),
-            lambda a, lp, b, kk: jax.vmap(learn_high, in_axes=(0, 0, 0, 0, None))(
-                a, lp, b, kk, t
-            ),
-            lambda a, lp, b, kk: (a, zeros(high_names)),
-            s.high,
-            agent_low.actor,
-            high_buffer,
-            k_high,
-        )
-        metrics = step_metrics(nxt, safety_m, low_m, high_m, hiro_m)
-        state = HIROState(
-            env=nxt,
-            low=agent_low,
-            high=agent_high,
-            low_buffer=low_buffer,
-            high_buffer=high_buffer,
-            goal=goal,
-            window=window,
-            key=key,
-        )
-        return state, metrics
 
-    return make_loop(loop, algo, init, real_step, total)
+def _goal_metrics(h: HIROConfig, obs, goal, true_next, new_goal, ended, r_low, step_r):
+    """One seed's diagnostics of the goals and how the low level follows them."""
+    at_bound = (jnp.abs(new_goal) >= 0.99 * h.goal_range).astype(jnp.float32)
+    on_edge = (  # on the goal set's boundary: a box face, the disc's circle
+        jnp.max(at_bound, axis=-1)
+        if h.goal_shape == "box"
+        else jnp.linalg.norm(new_goal, axis=-1) >= 0.99 * h.goal_range
+    )
+    return {
+        "hiro/goal_distance": -jnp.mean(r_low) / h.low_reward_scale,
+        # The window reward at this step's rate: its mean over steps is the mean
+        # reward of a full window (a per-window value would read 0 on most steps).
+        "hiro/high_reward": h.high_reward_scale * h.c * jnp.mean(step_r),
+        "hiro/windows": jnp.sum(ended).astype(jnp.float32),
+        "hiro/goal_norm": jnp.mean(jnp.linalg.norm(goal, axis=-1)),
+        # Per goal dim (x: along Run's corridor, y: across it), and the fresh goals
+        # with |g_i| within 1% of goal_range and on the goal set's boundary (summed
+        # over this step's windows: divide by hiro/windows for the fraction).
+        "hiro/goal_x": jnp.mean(goal[:, 0]),
+        "hiro/goal_y_abs": jnp.mean(jnp.abs(goal[:, 1])),
+        "hiro/new_goal_x_at_bound": jnp.sum(ended * at_bound[:, 0]),
+        "hiro/new_goal_y_at_bound": jnp.sum(ended * at_bound[:, 1]),
+        "hiro/new_goal_on_edge": jnp.sum(ended * on_edge),
+        # How well the low level follows: cos(goal, this step's xy displacement).
+        "hiro/goal_alignment": jnp.mean(
+            _cosine(goal, true_next[:, :GOAL_DIMS] - obs[:, :GOAL_DIMS])
+        ),
+    }
+
+
+def _record(h: HIROConfig, s: HIROState, raw, correction, nxt, new_goal):
+    """One seed's bookkeeping of a step: the low transitions, the windows and the
+    goals (the fresh one where a window ended, else the goal transition)."""
+    obs, goal = s.env.obs, s.goal
+    true_next = nxt.info["final_obs"]
+    terminal = nxt.done * (1.0 - nxt.info["truncation"])
+    low_buffer, next_goal, r_low = _store_low(
+        h, s.low_buffer, obs, goal, raw, true_next, terminal
+    )
+    step_r = nxt.reward - h.eta * correction
+    high_buffer, window, ended = _advance_windows(
+        h, s.high_buffer, s.window, obs, raw, step_r, nxt, true_next, terminal, new_goal
+    )
+    goal_next = jnp.where(ended[:, None], new_goal, next_goal)
+    metrics = _goal_metrics(h, obs, goal, true_next, new_goal, ended, r_low, step_r)
+    return low_buffer, high_buffer, goal_next, window, metrics
+
+
+def _explore_low(run: _Run, s: HIROState, t, keys):
+    """Every seed's raw low actions: uniform during warm-up, then mu_lo(s, g) + noise."""
+    low, h = run.algo.low, run.algo.cfg
+    return jax.lax.cond(
+        t < run.warm_low,
+        lambda kk: jax.vmap(lambda q: low.random_action(q, (run.n_envs,)))(kk),
+        lambda kk: jax.vmap(
+            lambda a, o, g, q: low.explore(a, low_observation(o, g, h.low_sees_xy), q)
+        )(s.low, s.env.obs, s.goal, kk),
+        keys,
+    )
+
+
+def _explore_goals(run: _Run, s: HIROState, obs, t, keys):
+    """Every seed's next goals (used where a window ends, at a restart too): uniform
+    during the high level's warm-up, then mu_hi(s) + noise."""
+    high = run.algo.high
+    return run.algo.goal(
+        jax.lax.cond(
+            t < run.warm_high,
+            lambda kk: jax.vmap(lambda q: high.random_action(q, (run.n_envs,)))(kk),
+            lambda kk: jax.vmap(high.explore)(s.high, obs, kk),
+            keys,
+        )
+    )
+
+
+def _update_levels(run: _Run, s: HIROState, low_buffer, high_buffer, t, k_low, k_high):
+    """Every seed's level updates of a step: the low level after its warm-up, the
+    high level on the last step of every c after its own (on the updated low actor)."""
+    n_seeds = k_low.shape[0]
+    c = run.algo.cfg.c
+    zeros = lambda names: {n: jnp.zeros((n_seeds,)) for n in names}
+    agent_low, low_m = jax.lax.cond(
+        t >= run.warm_low,
+        lambda a, b, kk: jax.vmap(
+            functools.partial(_learn_low, run), in_axes=(0, 0, 0, None)
+        )(a, b, kk, t),
+        lambda a, b, kk: (a, zeros(_LOW_METRICS)),
+        s.low,
+        low_buffer,
+        k_low,
+    )
+    agent_high, high_m = jax.lax.cond(
+        (t >= run.warm_high) & (t % c == c - 1),
+        lambda a, lp, b, kk: jax.vmap(
+            functools.partial(_learn_high, run), in_axes=(0, 0, 0, 0, None)
+        )(a, lp, b, kk, t),
+        lambda a, lp, b, kk: (a, zeros(_HIGH_METRICS)),
+        s.high,
+        agent_low.actor,
+        high_buffer,
+        k_high,
+    )
+    return agent_low, agent_high, low_m, high_m
+
+
+def _real_step(run: _Run, s: HIROState, t: jax.Array) -> tuple[HIROState, dict]:
+    """One trainer step of every seed: act, shield, step the envs, record, learn."""
+    keys = jax.vmap(lambda key: jax.random.split(key, 5))(s.key)
+    key, k_act, k_goal, k_low, k_high = (keys[:, i] for i in range(5))
+    raw = _explore_low(run, s, t, k_act)
+    # SAFETY LAYER (safe-HIRO): execute a*, keep the raw a for learning.
+    executed, correction, safety_m = run.shield.apply(
+        s.env.obs, s.env.info["constraints"], raw
+    )
+    # ENV STEP. done = 1 on an episode's last step; obs is then the restart and
+    # info["final_obs"] the true next observation.
+    nxt = step_envs(run.venv, s.env, executed)
+    new_goal = _explore_goals(run, s, nxt.obs, t, k_goal)
+    low_buffer, high_buffer, goal, window, hiro_m = jax.vmap(
+        functools.partial(_record, run.algo.cfg)
+    )(s, raw, correction, nxt, new_goal)
+    agent_low, agent_high, low_m, high_m = _update_levels(
+        run, s, low_buffer, high_buffer, t, k_low, k_high
+    )
+    state = HIROState(
+        env=nxt,
+        low=agent_low,
+        high=agent_high,
+        low_buffer=low_buffer,
+        high_buffer=high_buffer,
+        goal=goal,
+        window=window,
+        key=key,
+    )
+    return state, step_metrics(nxt, safety_m, low_m, high_m, hiro_m)
 
 
 ALGORITHM = Algorithm(
