@@ -189,7 +189,7 @@ _CARRIED = ("qpos", "qvel", "act", "qacc_warmstart")
 
 def _batch_threads() -> int:
     """Threads per simulation batch: the cores shared by the XLA devices that may call at
-    once (one per core by default, see `experiments.use_every_core`). SHRL_MUJOCO_THREADS
+    once (one per core by default, see `experiments.runtime.setup`). SHRL_MUJOCO_THREADS
     overrides."""
     override = os.environ.get("SHRL_MUJOCO_THREADS")
     if override:

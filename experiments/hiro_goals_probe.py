@@ -122,4 +122,7 @@ def _probe(opts: dict, tmp: Path) -> int:
 
 
 if __name__ == "__main__":
+    from experiments import runtime
+
+    runtime.setup()
     sys.exit(main(sys.argv[1:]))

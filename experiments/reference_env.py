@@ -431,4 +431,7 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
+    from experiments import runtime
+
+    runtime.setup()
     main()

@@ -1,31 +1,9 @@
 """Train an agent: `python -m experiments.run env=<task> algo=<algo> [key=value ...]`.
 
-    python -m experiments.run                                  # short td3 run on ball_run
-    python -m experiments.run env=car_run algo=td3 seeds=8 steps=200000 out=runs/car8
-    python -m experiments.run out=runs/car8 resume=true        # after a crash or a kill
-    python -m experiments.run out=runs/car8 resume=true steps=400000   # train it longer
-    python -m experiments.run env=ball_circle td3.batch_size=100 td3.hidden=300,300 help
-
-Every field of `shrl_jax.registry.RunConfig` is an option, nested ones dotted (`td3.tau=0.01`);
-`help` prints the resolved config with each field's doc. Bad input ends with a one-line error
-and exit status 1. The run directory holds config.json, metrics.csv, checkpoints/, curve.png
-and, once the run has finished, summary.json (see `shrl_jax.runner`).
-
-A run holds its directory's lock (run.lock) for its life: a second process on it ends
-with an error naming the holder. SIGTERM or SIGINT make it checkpoint after the current
-chunk and exit with status 79 (`shrl_jax.preemption`); a full disk, an unwritable folder
-or a checkpoint that cannot be read end it with a one-line error, resumable.
-
-One run over several processes (hosts), its seeds split over all their devices: the same
-command on each host, with `jax.distributed`'s three settings (docs/cluster.md, "One run
-over several processes"):
-
-    python -m experiments.run seeds=8 ... coordinator=HOST0:PORT num_processes=2 process_id=0
-    python -m experiments.run seeds=8 ... coordinator=HOST0:PORT num_processes=2 process_id=1
-    srun python -m experiments.run seeds=8 ... coordinator=auto    # SLURM (or Open MPI)
-
-Process 0 hosts the coordinator (listening on HOST0:PORT only) and alone writes and reads
-the run directory; the others take their config from it and write nothing.
+The command line of one training run: every field of `shrl_jax.registry.RunConfig` is an
+option (`help` prints them resolved, with their docs). It prepares and locks the run
+directory, then trains it with `shrl_jax.runner.Run`, on one process or several. Its
+options, examples and exits: `main`; more in docs/running.md and docs/cluster.md.
 """
 
 from __future__ import annotations
@@ -303,6 +281,37 @@ def fault_message(e: BaseException, out: Path | None) -> str | None:
 
 
 def main(argv: list[str]) -> int:
+    """Runs the command line `argv` (key=value words) and returns the exit status.
+
+        python -m experiments.run                                  # short td3 run on ball_run
+        python -m experiments.run env=car_run algo=td3 seeds=8 steps=200000 out=runs/car8
+        python -m experiments.run out=runs/car8 resume=true        # after a crash or a kill
+        python -m experiments.run out=runs/car8 resume=true steps=400000   # train it longer
+        python -m experiments.run env=ball_circle td3.batch_size=100 td3.hidden=300,300 help
+
+    Every field of `shrl_jax.registry.RunConfig` is an option, nested ones dotted
+    (`td3.tau=0.01`); `help` prints the resolved config with each field's doc. Bad input
+    ends with a one-line error and exit status 1. The run directory holds config.json,
+    metrics.csv, checkpoints/, curve.png and, once the run has finished, summary.json
+    (see `shrl_jax.runner.Run`).
+
+    A run holds its directory's lock (run.lock) for its life: a second process on it
+    ends with an error naming the holder. SIGTERM or SIGINT make it checkpoint after the
+    current chunk and exit with status 79 (`shrl_jax.preemption`); a full disk, an
+    unwritable folder or a checkpoint that cannot be read end it with a one-line error,
+    resumable.
+
+    One run over several processes (hosts), its seeds split over all their devices: the
+    same command on each host, with `jax.distributed`'s three settings (docs/cluster.md,
+    "One run over several processes"):
+
+        python -m experiments.run seeds=8 ... coordinator=HOST0:PORT num_processes=2 process_id=0
+        python -m experiments.run seeds=8 ... coordinator=HOST0:PORT num_processes=2 process_id=1
+        srun python -m experiments.run seeds=8 ... coordinator=auto    # SLURM (or Open MPI)
+
+    Process 0 hosts the coordinator (listening on HOST0:PORT only) and alone writes and
+    reads the run directory; the others take their config from it and write nothing.
+    """
     dist, argv = parse_distributed(argv)
     if not dist["coordinator"]:
         return _main(dist, argv)
@@ -409,6 +418,9 @@ def _run_locked(cfg: RunConfig, given: set[str], held: list) -> int:
 
 
 if __name__ == "__main__":
+    from experiments import runtime
+
+    runtime.setup()
     try:
         code = main(sys.argv[1:])
     except FaultExit as e:

@@ -1,35 +1,10 @@
 """The paper's figure 3, reproduced: algorithms x tasks, every seed reported.
 
-    python -m experiments.sweep                                   # original preset, 5 seeds
-    python -m experiments.sweep preset=bsg14 out=sweeps/bsg14
-    python -m experiments.sweep seeds=8 algos=hiro,safe_hiro envs=ball_run
-    python -m experiments.sweep report=true out=sweeps/original   # figure + RESULTS.md only
-    python -m experiments.sweep help
-
-Each cell (one algorithm on one task) is one `experiments.run` with its seeds vmapped,
-supervised by `experiments.launch` (a wall-clock limit; restarted from its last
-checkpoint if its watchdog reports a stall). `backend=local` (the default) runs `workers`
-cells side by side, each placed on `cell_cores` cores of its own (independent cells scale
-better as processes than as devices sharing one thread pool); `backend=ray` makes each
-cell a Ray task asking for `cell_cores` CPUs (`experiments.ray_cells`; Ray retries a cell
-whose worker died, and the run resumes from its last checkpoint):
-
-    python -m experiments.sweep backend=ray                 # a private cluster on 127.0.0.1
-    python -m experiments.sweep backend=ray address=auto    # the cluster `ray start` made
-    python -m experiments.sweep backend=ray address=HEAD_IP:6379 cell_cores=4
-The sweep is resumable cell by cell: a cell whose run directory holds summary.json is
-done and skipped, an unfinished one is resumed from its last checkpoint. Any other
-`key=value` that `experiments.run` accepts (e.g. `hiro.eta=0.2`, `steps=100000`) is passed
-to every cell, after the per-cell budget below.
-
-Outputs in `out`: one run directory per cell (`<env>__<algo>/`), `raw/` (every cell's
-per-episode metrics per seed, gzip'd CSV, with its safety-layer log and summary: what the
-report reads where a run directory is absent, so `report=true` rebuilds the page and the
-figure of a committed results folder), `figure3.png` (returns on the top row, continuous
-costs below, mean and 95% CI over seeds), `RESULTS.md` (final return and costs per cell
-with bootstrap CIs of the mean and the IQM, every seed listed, and each of the paper's
-claims as a stated permutation test with its verdict, `experiments/stats.py`),
-`sweep.json` (wall-clock per cell and in total).
+A sweep runs each cell (one algorithm on one task, its seeds vmapped) as an
+`experiments.run`, on this machine's cores or on a Ray cluster, resumable cell by cell,
+and writes the figure and RESULTS.md (every seed's final figures and a verdict on each of
+the paper's claims). Its options, examples and outputs: `main`; the backends:
+`run_cells`; more in docs/running.md ("Sweeps and ablations") and docs/cluster.md.
 """
 
 from __future__ import annotations
@@ -155,7 +130,17 @@ def core_groups(cores: list[int], per_cell: int) -> list[str]:
 
 def run_cells(cells, opts: dict, passthrough: list[str], out: Path, log=print) -> dict:
     """Runs the unfinished cells on the chosen backend; returns {cell: seconds} and, if a
-    signal stopped the sweep, "stopped": its name."""
+    signal stopped the sweep, "stopped": its name.
+
+    Each cell (one algorithm on one task) is one `experiments.run` with its seeds
+    vmapped, supervised by `experiments.launch` (a wall-clock limit; restarted from its
+    last checkpoint if its watchdog reports a stall). `backend=local` (the default) runs
+    `workers` cells side by side, each placed on `cell_cores` cores of its own
+    (independent cells scale better as processes than as devices sharing one thread
+    pool: `run_cells_locally`); `backend=ray` makes each cell a Ray task asking for
+    `cell_cores` CPUs (`experiments.ray_cells`; Ray retries a cell whose worker died,
+    and the run resumes from its last checkpoint).
+    """
     jobs = cell_jobs(cells, opts, passthrough, out)
     if opts["backend"] == "ray":
         from experiments import ray_cells
@@ -901,6 +886,32 @@ def parse(argv: list[str]) -> tuple[dict, list[str]]:
 
 
 def main(argv: list[str]) -> int:
+    """Runs the command line `argv` (key=value words) and returns the exit status.
+
+        python -m experiments.sweep                                   # original preset, 5 seeds
+        python -m experiments.sweep preset=bsg14 out=sweeps/bsg14
+        python -m experiments.sweep seeds=8 algos=hiro,safe_hiro envs=ball_run
+        python -m experiments.sweep report=true out=sweeps/original   # figure + RESULTS.md only
+        python -m experiments.sweep help
+        python -m experiments.sweep backend=ray                 # a private cluster on 127.0.0.1
+        python -m experiments.sweep backend=ray address=auto    # the cluster `ray start` made
+        python -m experiments.sweep backend=ray address=HEAD_IP:6379 cell_cores=4
+
+    How the cells run: `run_cells`. The sweep is resumable cell by cell: a cell whose run
+    directory holds summary.json is done and skipped, an unfinished one is resumed from
+    its last checkpoint. Any other `key=value` that `experiments.run` accepts (e.g.
+    `hiro.eta=0.2`, `steps=100000`) is passed to every cell, after the per-cell budget
+    (`cell_args`).
+
+    Outputs in `out`: one run directory per cell (`<env>__<algo>/`), `raw/` (every cell's
+    per-episode metrics per seed, gzip'd CSV, with its safety-layer log and summary: what
+    the report reads where a run directory is absent, so `report=true` rebuilds the page
+    and the figure of a committed results folder; `RAW`), `figure3.png` (returns on the
+    top row, continuous costs below, mean and 95% CI over seeds), `RESULTS.md` (final
+    return and costs per cell with bootstrap CIs of the mean and the IQM, every seed
+    listed, and each of the paper's claims as a stated permutation test with its
+    verdict, `experiments/stats.py`), `sweep.json` (wall-clock per cell and in total).
+    """
     opts, passthrough = parse(argv)
     envs, algos = opts["envs"].split(","), opts["algos"].split(",")
     out = Path(opts["out"] or f"sweeps/{opts['preset']}")
@@ -945,4 +956,7 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
+    from experiments import runtime
+
+    runtime.setup()
     sys.exit(main(sys.argv[1:]))

@@ -1,5 +1,5 @@
 """Seeds over devices: the seed axis of a run's state is split over a 1-d mesh of the
-devices (one XLA CPU device per core by default, see `experiments.use_every_core`)
+devices (one XLA CPU device per core by default, see `experiments.runtime.setup`)
 with `shard_map`; seeds are independent, so no device talks to another. Over several
 processes (`jax.distributed.initialize()`, one per host) the mesh spans every process's
 devices, the same program runs on each, and only process 0 writes files: `gather` brings

@@ -1,5 +1,5 @@
 """Shared set-up: the persistent compilation cache (the same folder as every experiment script,
-see experiments/__init__.py), so programs compiled once are loaded in later sessions."""
+experiments.runtime), so programs compiled once are loaded in later sessions."""
 
 import os
 
@@ -17,9 +17,6 @@ compile as a user's do (the parity of a chaotic Ball Circle episode moves by a f
 between the two)."""
 
 
-import experiments  # noqa: F401  isort: skip  sets up JAX (cache, devices) before it starts
+from experiments import runtime  # noqa: E402
 
-import jax  # noqa: E402
-
-jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+runtime.setup()  # the cache and one device per core, as every command does where it starts

@@ -104,11 +104,12 @@ def test_batched_physics_step_has_no_lapack_call():
         states, actions).pretty_print()
 
 
-def _devices(env_extra: dict) -> int:
+def _devices(env_extra: dict, code: str = "from experiments import runtime; "
+             "runtime.setup(); import jax; print(jax.device_count())") -> int:
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
     env.update(env_extra)
     out = subprocess.run(
-        [sys.executable, "-c", "import experiments, jax; print(jax.device_count())"],
+        [sys.executable, "-c", code],
         env=env, capture_output=True, text=True, timeout=120, check=True)
     return int(out.stdout.split()[-1])
 
@@ -117,3 +118,15 @@ def test_one_device_per_core_unless_the_user_chose():
     assert _devices({}) == len(os.sched_getaffinity(0))
     assert _devices({"XLA_FLAGS": "--xla_force_host_platform_device_count=3"}) == 3
     assert _devices({"JAX_NUM_CPU_DEVICES": "1"}) == 1
+
+
+def test_importing_the_packages_sets_nothing_up():
+    """Only `runtime.setup()` chooses devices and the cache: an import leaves JAX as it is."""
+    code = ("import experiments, experiments.run, envs_mjx, shrl_jax, jax; "
+            "print(jax.config.jax_compilation_cache_dir is None and jax.device_count())")
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env.pop("XLA_FLAGS", None)
+    env.pop("JAX_NUM_CPU_DEVICES", None)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                         text=True, timeout=120, check=True)
+    assert out.stdout.split()[-1] == "1"

@@ -191,4 +191,7 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
+    from experiments import runtime
+
+    runtime.setup()
     sys.exit(main(sys.argv[1:]))

@@ -1,31 +1,10 @@
 """FSRL's safe-RL baselines (PyTorch on tianshou), timed on the pybullet reference: the
 peers of our trpo_lag, ppo_lag and cpo.
 
-    make peers-fsrl    (creates .venv-fsrl, the environment this module runs in)
-    .venv-fsrl/bin/python -m experiments.bench.fsrl_peers peer=cpo env_id=SafetyCarRun-v0
-
-FSRL (`fast-safe-rl` 0.1.0 on PyPI) is the PyTorch library that has all three methods and
-was built around bullet-safety-gym. OmniSafe 0.5.0, the other candidate, does not install
-here: safety-gymnasium pins pygame 2.1.0, which has no Python 3.11 wheel and does not build
-without SDL, and with `--no-deps` safety-gymnasium fails to import on Python 3.11 (a
-dataclass field with an ndarray default). FSRL needs numpy 1.x, tianshou 0.5 and wandb
-0.14, which clash with the core install, so it lives in a virtual environment of its own
-without jax; this module imports nothing of ours that needs jax, and nothing else in the
-project imports FSRL.
-
-Set up like ours (`OURS`, checked against our configs by tests/test_bench.py): [64, 64]
-networks (FSRL's are ReLU, ours tanh), gamma 0.99, GAE lambda 0.97, one thread, and the
-cost limit of our bsg14 preset (10), the version of the task both run in the benchmark.
-FSRL collects whole episodes, so each update takes one episode from each of
-`round(2048 / episode length)` envs, the ~2,048 steps of our 16 envs x 128 steps. TRPO-Lag
-and CPO: one natural-gradient step on the whole batch per update (max KL 0.01 / 0.001, 10
-CG iterations, 10 backtracks by 0.8), then 10 full-batch critic steps (ours: 10 epochs of 8
-minibatches, the same samples in fewer, larger steps, which favours the peer). PPO-Lag:
-10 epochs of 64-sample minibatches (ours: 32 minibatches), clip 0.2, lr 3e-4, grad norm 0.5.
-
-Prints one JSON line in the shape of `experiments.bench.peers`: per repeat, wall and CPU
-time, env steps, the time inside updates (`ms_per_update`) and the rest per env step
-(collection: env, acting, tianshou's buffers).
+The trainer benchmark (`experiments.bench.trainers`) puts these beside ours, set up like
+ours (`OURS`). FSRL's dependencies clash with the core install, so this module runs in an
+environment of its own, .venv-fsrl (`make peers-fsrl`; `available`), and imports nothing
+of ours that needs jax.
 """
 
 from __future__ import annotations
@@ -38,6 +17,11 @@ import time
 from experiments.bench.report import importable, installed_versions
 
 PEERS = ("trpo_lag", "ppo_lag", "cpo")
+"""FSRL's methods measured. FSRL (`fast-safe-rl` 0.1.0 on PyPI) is the PyTorch library
+that has all three methods and was built around bullet-safety-gym. OmniSafe 0.5.0, the
+other candidate, does not install here: safety-gymnasium pins pygame 2.1.0, which has no
+Python 3.11 wheel and does not build without SDL, and with `--no-deps` safety-gymnasium
+fails to import on Python 3.11 (a dataclass field with an ndarray default)."""
 PACKAGES = ("torch", "fast-safe-rl", "tianshou", "bullet-safety-gym", "gymnasium", "numpy")
 STEPS_PER_UPDATE = 2048
 """Our on-policy batch per seed and update (16 envs x 128 steps)."""
@@ -59,11 +43,25 @@ OURS = {
     "ppo_minibatches": 32,
     "ppo_max_grad_norm": 0.5,
 }
-"""Our defaults that the peers copy (written out: our configs need jax, this env has none)."""
+"""Our defaults that the peers copy (written out: our configs need jax, this env has none).
+
+Checked against our configs by tests/test_bench.py: [64, 64] networks (FSRL's are ReLU,
+ours tanh), gamma 0.99, GAE lambda 0.97, one thread, and the cost limit of our bsg14
+preset (10), the version of the task both run in the benchmark. TRPO-Lag and CPO: one
+natural-gradient step on the whole batch per update (max KL 0.01 / 0.001, 10 CG
+iterations, 10 backtracks by 0.8), then 10 full-batch critic steps (ours: 10 epochs of 8
+minibatches, the same samples in fewer, larger steps, which favours the peer). PPO-Lag:
+10 epochs of 64-sample minibatches (ours: 32 minibatches), clip 0.2, lr 3e-4, grad norm
+0.5."""
 
 
 def available() -> bool:
-    """True when FSRL and the reference envs can be imported (in .venv-fsrl)."""
+    """True when FSRL and the reference envs can be imported (in .venv-fsrl).
+
+    FSRL needs numpy 1.x, tianshou 0.5 and wandb 0.14, which clash with the core install,
+    so it lives in a virtual environment of its own without jax (`make peers-fsrl`
+    creates it); nothing else in the project imports FSRL.
+    """
     return importable("torch", "fsrl", "tianshou", "bullet_safety_gym")
 
 
@@ -112,7 +110,14 @@ def measure(
     peer: str, env_id: str, updates: int, repeats: int, seed: int = 0, threads: int = 1
 ) -> dict:
     """FSRL's `peer` learning on `env_id`: `repeats` timed runs of `updates`
-    collect-and-update cycles each, after one untimed cycle (torch's first-call costs)."""
+    collect-and-update cycles each, after one untimed cycle (torch's first-call costs).
+
+    FSRL collects whole episodes, so each update takes one episode from each of
+    `round(2048 / episode length)` envs, the ~2,048 steps of our 16 envs x 128 steps
+    (`STEPS_PER_UPDATE`). Returns the shape of `experiments.bench.peers`' results: per
+    repeat, wall and CPU time, env steps, the time inside updates (`ms_per_update`) and
+    the rest per env step (collection: env, acting, tianshou's buffers).
+    """
     import bullet_safety_gym  # noqa: F401  (registers the Safety* envs)
     import gymnasium as gym
     import numpy as np
@@ -190,6 +195,11 @@ DOCS = {"peer": f"which peer: {', '.join(PEERS)}", "env_id": "the reference's en
 
 
 def main(argv: list[str] | None = None) -> int:
+    """One FSRL peer measurement (key=value words, `DOCS`), printed as one JSON line.
+
+        make peers-fsrl    (creates .venv-fsrl, the environment this module runs in)
+        .venv-fsrl/bin/python -m experiments.bench.fsrl_peers peer=cpo env_id=SafetyCarRun-v0
+    """
     from experiments.cli import parse_overrides
 
     args = parse_overrides(sys.argv[1:] if argv is None else argv, DEFAULTS, DOCS,

@@ -1,31 +1,10 @@
 """The peers a user would pick instead, timed on the real pybullet reference env.
 
-    python -m experiments.bench.peers peer=td3 env_id=SafetyBallRun-v0 [size=N] [repeats=R]
-    python -m experiments.bench.peers peer=trpo env_id=SafetyCarRun-v0 [size=N] [threads=T]
-
-Stable-Baselines3's TD3 and sb3-contrib's TRPO (PyTorch, CPU) on bullet-safety-gym 1.4.0,
-set up like ours (`shrl_jax.algos.td3.TD3Config`, `shrl_jax.algos.trpo.TRPOConfig` defaults):
-
-- TD3: [64, 64] ReLU actor and twin critics, batch 256, one gradient step per env step,
-  `learning_starts` uniform random steps first (ours: `warmup_steps`), Gaussian exploration
-  noise 0.1, lr 3e-4 for both (SB3 has one learning rate; ours are 3e-4 actor, 1e-3 critic:
-  the cost of an update does not depend on it).
-- TRPO: [64, 64] tanh policy and value networks, n_steps 2048 (ours: 16 envs x 128 steps),
-  10 value epochs of 256-sample minibatches (80 Adam steps, as ours), 10 CG iterations,
-  GAE lambda 0.97, max KL 0.01.
-
-Each call prints one JSON line: env steps/s while learning (the warm-up excluded: TD3's
-random steps, TRPO's first rollout and update), ms per update (TD3: one gradient step;
-TRPO: one policy + value update) and the rest of a step (env, acting, replay, SB3's
-bookkeeping). The figures are per repeat; a repeat carries its wall time, the CPU time of
-this process and of the whole machine, so the caller can discard disturbed repeats
-(`experiments.bench.timing.summarize`). Torch runs on `threads` threads; the caller pins the
-process with taskset (`measure`), as it pins ours.
-
-The packages are optional (`pip install -e '.[peers]'`, or `make bench`); `available()` says
-whether they are installed, and nothing else in the project imports them. `measure` also
-runs FSRL's TRPO-Lagrangian, PPO-Lagrangian and CPO (`experiments.bench.fsrl_peers`) in
-their own environment, .venv-fsrl (`make peers-fsrl`).
+Stable-Baselines3's TD3 and sb3-contrib's TRPO (PyTorch, CPU) on bullet-safety-gym
+1.4.0, set up like ours (`measure_td3`, `measure_trpo`), so that the trainer benchmark
+(`experiments.bench.trainers`) can put our throughput beside theirs; `measure` runs one
+in a pinned subprocess, FSRL's safe-RL peers (`experiments.bench.fsrl_peers`) too. The
+packages are optional, and nothing else in the project imports them (`available`).
 """
 
 from __future__ import annotations
@@ -56,7 +35,12 @@ PACKAGES = (
 
 def available(peer: str | None = None) -> bool:
     """Whether `peer` can be measured (default: any peer): SB3's when torch, SB3,
-    sb3-contrib and bullet-safety-gym import here, FSRL's when .venv-fsrl is set up."""
+    sb3-contrib and bullet-safety-gym import here, FSRL's when .venv-fsrl is set up.
+
+    The packages are optional (`pip install -e '.[peers]'`, or `make bench`), and
+    nothing else in the project imports them; FSRL's environment is .venv-fsrl (`make
+    peers-fsrl`).
+    """
     if peer is None:
         return any(available(p) for p in PEERS)
     if peer in fsrl_peers.PEERS:
@@ -139,7 +123,15 @@ def _warm_then_repeat(
 
 
 def measure_td3(env_id: str, steps: int, repeats: int, seed: int = 0) -> dict:
-    """SB3 TD3 learning on `env_id`: `repeats` timed runs of `steps` env steps each."""
+    """SB3 TD3 learning on `env_id`: `repeats` timed runs of `steps` env steps each.
+
+    Set up like ours (`shrl_jax.algos.td3.TD3Config` defaults): [64, 64] ReLU actor and
+    twin critics, batch 256, one gradient step per env step, `learning_starts` uniform
+    random steps first (ours: `warmup_steps`), Gaussian exploration noise 0.1, lr 3e-4
+    for both (SB3 has one learning rate; ours are 3e-4 actor, 1e-3 critic: the cost of
+    an update does not depend on it). The warm-up (TD3's random steps) is not timed; a
+    repeat's ms per update is one gradient step's.
+    """
     import numpy as np
     from stable_baselines3 import TD3
     from stable_baselines3.common.noise import NormalActionNoise
@@ -188,7 +180,14 @@ def measure_td3(env_id: str, steps: int, repeats: int, seed: int = 0) -> dict:
 
 
 def measure_trpo(env_id: str, rollouts: int, repeats: int, seed: int = 0) -> dict:
-    """sb3-contrib TRPO on `env_id`: `repeats` timed runs of `rollouts` rollouts+updates."""
+    """sb3-contrib TRPO on `env_id`: `repeats` timed runs of `rollouts` rollouts+updates.
+
+    Set up like ours (`shrl_jax.algos.trpo.TRPOConfig` defaults): [64, 64] tanh policy
+    and value networks, n_steps 2048 (ours: 16 envs x 128 steps), 10 value epochs of
+    256-sample minibatches (80 Adam steps, as ours), 10 CG iterations, GAE lambda 0.97,
+    max KL 0.01. The first rollout and update are not timed; a repeat's ms per update is
+    one policy + value update's.
+    """
     import torch
     from sb3_contrib import TRPO
 
@@ -247,6 +246,13 @@ def measure(
     cycles per repeat (FSRL's, run by .venv-fsrl's Python). Returns the JSON dict of
     `measure_td3` / `measure_trpo` / `fsrl_peers.measure`, or {"error": ...} on failure
     or timeout.
+
+    The subprocess prints one JSON line: env steps/s while learning (the warm-up
+    excluded), ms per update and the rest of a step (env, acting, replay, SB3's
+    bookkeeping). The figures are per repeat; a repeat carries its wall time, the CPU
+    time of this process and of the whole machine, so the caller can discard disturbed
+    repeats (`experiments.bench.timing.summarize`). Torch runs on `threads` threads; this
+    function pins the process with taskset, as the trainer benchmark pins ours.
     """
     fsrl = peer in fsrl_peers.PEERS
     if fsrl and not available(peer):
@@ -286,6 +292,11 @@ DOCS = {"peer": f"which peer: {', '.join(SB3_PEERS)} (FSRL's: experiments.bench.
 
 
 def main(argv: list[str] | None = None) -> int:
+    """One SB3 peer measurement (key=value words, `DOCS`), printed as one JSON line.
+
+        python -m experiments.bench.peers peer=td3 env_id=SafetyBallRun-v0 [size=N] [repeats=R]
+        python -m experiments.bench.peers peer=trpo env_id=SafetyCarRun-v0 [size=N] [threads=T]
+    """
     from experiments.cli import parse_overrides
 
     args = parse_overrides(sys.argv[1:] if argv is None else argv, DEFAULTS, DOCS,
@@ -317,4 +328,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from experiments import runtime
+
+    runtime.setup()
     sys.exit(main())

@@ -112,5 +112,8 @@ def bench_safety(quick: bool) -> str:
 
 
 if __name__ == "__main__":
+    from experiments import runtime
+
+    runtime.setup()
     k, repeats, kind = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
     print(json.dumps(benchmark_projection(4096, K=k, repeats=repeats, box=kind == "box")))

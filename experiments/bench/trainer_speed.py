@@ -380,6 +380,9 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
+    from experiments import runtime
+
+    runtime.setup()
     import sys
 
     sys.exit(main(sys.argv[1:]))

@@ -1,36 +1,10 @@
 """Trainer throughput against the peers and against the machine's own limit.
 
-    python -m experiments.bench trainers [quick=true]    (writes BENCHMARKS.md)
-    python -m experiments.bench.trainers [quick=true] [only=td3,trpo]   (prints it only)
-    python -m experiments.bench.trainers render=runs/bench/trainers-<time>.json
-
-For every algorithm registered in `shrl_jax.registry.ALGOS`, on ball_run (preset bsg14,
-the version the pybullet reference ships), at 1, 4, 16 and 64 vmapped seeds: env steps/s
-in total and per seed, time per seed-step, compile time, XLA's buffer bytes per seed and
-the process's peak RSS; td3 and trpo (one per peer family) also at 16 seeds on 2
-simulated CPU devices (`XLA_FLAGS=--xla_force_host_platform_device_count=2`, both cores),
-td3 also on car_run. Beside them, in the same run: Stable-Baselines3's TD3 and
-sb3-contrib's TRPO on the pybullet reference (`experiments.bench.peers`; BallRun and CarRun),
-FSRL's TRPO-Lagrangian, PPO-Lagrangian and CPO beside ours (`experiments.bench.fsrl_peers`,
-in .venv-fsrl from `make peers-fsrl`; a peer that is not installed is named, not measured),
-the machine's float32 matmul rate at the updates' shapes and at 2048^3 (its peak), which
-the learners' FLOP/s are divided by (`experiments.bench.flops.flop_fraction`), and TD3's
-update timed alone (`experiments.bench.trainer_speed.td3_update_speed`).
-
-Results: the section of BENCHMARKS.md, and every raw figure in
-runs/bench/trainers-<time>.json.
-
-Each measurement is a fresh subprocess pinned with taskset to one core, under a timeout.
-Two run at once, one per core, so their compiles overlap; a file lock makes every timed
-interval run alone (compiles hold it shared, timing exclusive), and a repeat during
-which other processes used more than a quarter of a core is discarded and repeated
-(`experiments.bench.timing.disturbance`). Figures are medians of at least 3 clean repeats;
-a figure with fewer is marked with "~" and the table says how many were clean.
-
-quick=true: 16 seeds (and 1 seed for td3), no 2-device run, peers on BallRun only, the
-matmul measured once, disturbed repeats flagged rather than replaced. Compiled programs come
-from the persistent cache when present: the first run on a machine compiles each
-program (minutes each for the car and HIRO), later runs load them.
+The trainer benchmark behind BENCHMARKS.md's section: every registered algorithm's env
+steps/s at several seed counts, beside the peers a user would pick instead
+(`experiments.bench.peers`, `experiments.bench.fsrl_peers`) and the machine's float32
+matmul rate, each measured in a pinned subprocess. What one run measures: `plan` and
+`run`; how it times: `Jobs`; its command line: `main`.
 """
 
 from __future__ import annotations
@@ -64,7 +38,16 @@ BIG_SEEDS = 64
 
 
 class Jobs:
-    """Runs measurements in pinned subprocesses, at most one per core at a time."""
+    """Runs measurements in pinned subprocesses, at most one per core at a time.
+
+    Each measurement is a fresh subprocess pinned with taskset to one core, under a
+    timeout. Two run at once, one per core, so their compiles overlap; a file lock makes
+    every timed interval run alone (compiles hold it shared, timing exclusive), and a
+    repeat during which other processes used more than a quarter of a core is discarded
+    and repeated (`experiments.bench.timing.disturbance`). Figures are medians of at
+    least 3 clean repeats; a figure with fewer is marked with "~" and the table says how
+    many were clean.
+    """
 
     def __init__(self, max_tries: int = 0):
         self.max_tries = max_tries
@@ -246,7 +229,15 @@ def _matmul_worker() -> dict:
 
 
 def plan(algos: tuple[str, ...], quick: bool) -> dict:
-    """What one run measures: {"ours": [(algo, env, seeds, devices)], "peers": [...]}."""
+    """What one run measures: {"ours": [(algo, env, seeds, devices)], "peers": [...]}.
+
+    For every algorithm in `algos`, on ball_run (preset bsg14, the version the pybullet
+    reference ships), at 1, 4, 16 and 64 vmapped seeds (`SEED_COUNTS`); td3, hiro and
+    trpo also at 16 seeds on every core, one simulated CPU device each
+    (`XLA_FLAGS=--xla_force_host_platform_device_count=2` on two cores), td3 also on
+    car_run; the algorithms' peers on BallRun and CarRun. `quick`: 16 seeds (and 1 seed
+    for the first algorithm, td3), no run on several devices, peers on BallRun only.
+    """
     bases = [a for a in algos if not a.startswith("safe_")]
     if quick:
         ours = [(a, "ball_run", COMPARE_SEEDS, 1) for a in algos]
@@ -269,7 +260,20 @@ def plan(algos: tuple[str, ...], quick: bool) -> dict:
 
 def run(quick: bool, only: tuple[str, ...] = ()) -> dict:
     """Every measurement of one benchmark run (the raw dicts); `only`: a subset of
-    the registered algorithms (default: all of them)."""
+    the registered algorithms (default: all of them).
+
+    Ours (`plan`): env steps/s in total and per seed, time per seed-step, compile time,
+    XLA's buffer bytes per seed and the process's peak RSS. Beside them, in the same
+    run: Stable-Baselines3's TD3 and sb3-contrib's TRPO on the pybullet reference
+    (`experiments.bench.peers`; BallRun and CarRun), FSRL's TRPO-Lagrangian,
+    PPO-Lagrangian and CPO beside ours (`experiments.bench.fsrl_peers`, in .venv-fsrl
+    from `make peers-fsrl`; a peer that is not installed is named, not measured), the
+    machine's float32 matmul rate at the updates' shapes and at 2048^3 (its peak), which
+    the learners' FLOP/s are divided by (`experiments.bench.flops.flop_fraction`), and
+    TD3's update timed alone (`experiments.bench.trainer_speed.td3_update_speed`). With
+    `quick` the matmul is measured once and disturbed repeats are flagged rather than
+    replaced (`Jobs`).
+    """
     from shrl_jax.registry import ALGOS
 
     unknown = [a for a in only if a not in ALGOS]
@@ -367,6 +371,17 @@ DOCS = {"quick": "16 seeds only, peers on BallRun only (minutes, not half an hou
 
 
 def main(argv: list[str]) -> int:
+    """Runs the command line `argv` (key=value words, `DOCS`) and returns the exit status.
+
+        python -m experiments.bench trainers [quick=true]    (writes BENCHMARKS.md)
+        python -m experiments.bench.trainers [quick=true] [only=td3,trpo]   (prints it only)
+        python -m experiments.bench.trainers render=runs/bench/trainers-<time>.json
+
+    Results: the section of BENCHMARKS.md, and every raw figure in
+    runs/bench/trainers-<time>.json (`bench_trainers`). Compiled programs come from the
+    persistent cache when present: the first run on a machine compiles each program
+    (minutes each for the car and HIRO), later runs load them.
+    """
     if argv[:1] == ["_matmul"]:
         die_with_parent()
         print(json.dumps(_matmul_worker()))
@@ -388,4 +403,7 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
+    from experiments import runtime
+
+    runtime.setup()
     sys.exit(main(sys.argv[1:]))
