@@ -1,31 +1,9 @@
 """The host side of a run: a Python loop over jitted chunks, sharded over seeds.
 
-Between chunks it prints a progress line (env steps/s, compile time apart), appends the
-finished episodes to the run's files (`shrl_jax.run_files`) and saves an orbax checkpoint
-(the latest few kept). The seed axis is sharded over the devices (`shrl_jax.sharding`).
-
-A run directory:
-
-    config.json        the resolved config
-    metrics.csv        one row per finished episode
-    train_metrics.csv  per seed and chunk, the chunk's means of every train/, loss/,
-                       safety/ (and algorithm-specific) metric
-    checkpoints/       orbax checkpoints of the whole train state (replay buffers included)
-    curve.png          return and cost vs env steps, mean and 95% CI over seeds (at the end)
-    summary.json       written last: its presence marks the run complete
-
-Resuming restores the newest intact checkpoint (`shrl_jax.checkpoint_sums`: a damaged
-one is set aside and the one before it used), drops metrics rows written after it, and
-runs the same chunks again, so a killed and resumed run ends with the same metrics as an
-uninterrupted one (wall_time_s aside). A resumed run may be longer than the saved one: its
-replay buffers, capped at the old length, grow as if made for the new one
-(`shrl_jax.replay.grow`). SIGTERM or SIGINT stop a run after its current chunk, saved
-(`shrl_jax.preemption`).
-
-Over several processes (`jax.distributed`, see `experiments.run`), each process holds its
-devices' seeds; process 0 alone writes and reads the run directory: it gathers every
-seed's metrics and state to write them, and on resume restores the checkpoint and sends
-it to the others. The other hosts need no shared filesystem.
+`Run` trains a run directory's config chunk by chunk: between chunks it reports
+progress, appends the finished episodes to the run's files (`shrl_jax.run_files`) and
+saves a checkpoint, so that a killed run resumes where it was saved. `experiments.run`
+is its command line.
 """
 
 from __future__ import annotations
@@ -166,7 +144,26 @@ def _fit(stored, template):
 
 
 class Run:
-    """A resumable training run of `cfg` in `out_dir` (which the caller has prepared)."""
+    """A resumable training run of `cfg` in `out_dir` (which the caller has prepared).
+
+    Between chunks it prints a progress line (env steps/s, compile time apart), appends
+    the finished episodes to the run's files (`shrl_jax.run_files`) and saves an orbax
+    checkpoint (the latest few kept). The seed axis is sharded over the devices
+    (`shrl_jax.sharding`). A run directory:
+
+        config.json        the resolved config
+        metrics.csv        one row per finished episode
+        train_metrics.csv  per seed and chunk, the chunk's means of every train/, loss/,
+                           safety/ (and algorithm-specific) metric
+        checkpoints/       orbax checkpoints of the whole train state (replay buffers included)
+        curve.png          return and cost vs env steps, mean and 95% CI over seeds (at the end)
+        summary.json       written last: its presence marks the run complete
+
+    Over several processes (`jax.distributed`, see `experiments.run`), each process
+    holds its devices' seeds; process 0 alone writes and reads the run directory: it
+    gathers every seed's metrics and state to write them, and on resume restores the
+    checkpoint and sends it to the others. The other hosts need no shared filesystem.
+    """
 
     def __init__(
         self,
@@ -305,7 +302,16 @@ class Run:
     # loop -----------------------------------------------------------------------------
     def run(self, resume: bool = False, stop: StopSignals | None = None) -> dict:
         """Trains to the end (or from the newest intact checkpoint with `resume`) and
-        returns the summary; raises `Preempted` after saving when `stop` is requested."""
+        returns the summary; raises `Preempted` after saving when `stop` is requested.
+
+        Resuming restores the newest intact checkpoint (`shrl_jax.checkpoint_sums`: a
+        damaged one is set aside and the one before it used), drops metrics rows written
+        after it, and runs the same chunks again, so a killed and resumed run ends with
+        the same metrics as an uninterrupted one (wall_time_s aside). A resumed run may be
+        longer than the saved one: its replay buffers, capped at the old length, grow as
+        if made for the new one (`shrl_jax.replay.grow`). SIGTERM or SIGINT (`stop`,
+        `shrl_jax.preemption`) stop a run after its current chunk, saved.
+        """
         cfg = self.cfg
         stop = stop or StopSignals(self.log)
         keys = seed_keys(cfg)

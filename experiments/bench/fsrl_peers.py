@@ -199,6 +199,9 @@ def main(argv: list[str] | None = None) -> int:
 
         make peers-fsrl    (creates .venv-fsrl, the environment this module runs in)
         .venv-fsrl/bin/python -m experiments.bench.fsrl_peers peer=cpo env_id=SafetyCarRun-v0
+
+    `experiments.bench.peers.measure` runs it with .venv-fsrl's Python in a pinned
+    subprocess; `size=0` is the default, 3 cycles per repeat.
     """
     from experiments.cli import parse_overrides
 

@@ -296,6 +296,9 @@ def main(argv: list[str] | None = None) -> int:
 
         python -m experiments.bench.peers peer=td3 env_id=SafetyBallRun-v0 [size=N] [repeats=R]
         python -m experiments.bench.peers peer=trpo env_id=SafetyCarRun-v0 [size=N] [threads=T]
+
+    `measure` runs it in a pinned subprocess; `size=0` is the default size (td3: 2,000
+    env steps, trpo: 2 rollouts per repeat).
     """
     from experiments.cli import parse_overrides
 

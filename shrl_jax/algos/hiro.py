@@ -1,36 +1,10 @@
 """HIRO (Nachum et al. 2018) and safe-HIRO (paper sec. 4) in the scan trainer.
 
-Two TD3 levels (`shrl_jax.algos.td3.TD3`), vmapped over seeds like every algorithm:
-
-* The high level acts every `c` env steps and at every episode start. Its action is a
-  goal: a relative target on the goal dims obs[0:2] (0.1 * the agent's xy in metres),
-  in the goal set `goal_shape`: +-`goal_range` per dim (box), or within `goal_range`
-  of the agent (disc, polar: its TD3 acts in the unit box,
-  `hiro_goals.goal_from_action`). Between decisions the goal moves with the agent
-  (HIRO eq. 3): g_{t+1} = s_t + g_t - s_{t+1} on the goal dims.
-* The low level observes (s, g), acts in the env and is rewarded
-  r_t = -sqrt(||s_t + g_t - s_{t+1}||^2 + 1e-10) (times low_reward_scale). Its next goal
-  always follows the goal transition, also where the high level re-decides (as HIRO's
-  code stores it: the re-decision is the high level's business). s_{t+1} is
-  `info["final_obs"]`, the true next obs, at an episode's last step.
-* The high level stores one window of up to c steps (an episode end cuts it short):
-  (s_t, g_t, R, s_{t+c}, terminal, the states and raw low actions of the window), with
-  R = high_reward_scale * sum_i (R_{t+i} - eta * ||a_{t+i} - a*_{t+i}||), the paper's
-  shaped reward (eq. 4); plain HIRO has a* = a.
-* Off-policy correction (`relabel`): every sampled high batch is relabelled with the
-  current low policy: of the stored g, s_{t+c} - s_t and Gaussian draws around it, the
-  goal under which mu_lo best reproduces the window's actions replaces g.
-* safe-HIRO: the shield (`shrl_jax.safety.shield`) projects the low level's raw action a; the
-  env executes a*, both buffers keep the raw a (what relabelling compares with mu_lo),
-  and the high reward pays eta * ||a - a*||.
-
-Updates: `hiro.low.updates_per_step` low updates every trainer step and
-`hiro.high.updates_per_step` high updates every c steps, each level after its own
-`warmup_steps` of uniform random actions or goals. Each level reports its update
-count (`train/updates_low`, `train/updates_high`: 1 on steps it updated), over whose
-steps the diagnostics average its `*_low` / `*_high` metrics (`loop.update_count_key`).
-Replay buffers are capped at what the run can fill (`low_capacity`, `high_capacity`). The goal ranges and the defaults'
-measurements: docs/results.md ("HIRO's defaults").
+The paper's method: a high TD3 level that picks a goal every `c` env steps and a low
+TD3 level rewarded for reaching it; safe-HIRO puts the shield between the low level and
+the env and charges the high level for its corrections. How a step goes: `make_train`;
+the goal sets and relabelling: `hiro_goals`; the defaults: docs/results.md ("HIRO's
+defaults").
 """
 
 from __future__ import annotations
@@ -119,7 +93,7 @@ class HIROConfig:
     relabel_std: float = 0.5
     """Std of the Gaussian candidates, in units of goal_range."""
     low_sees_xy: bool = True
-    """Whether the low level observes the absolute xy (obs[0:2]); see the module doc."""
+    """Whether the low level observes the absolute xy (obs[0:2]); see `make_train`."""
     high_sees_invariant: bool = True
     """Whether the high level's actor and critic see the task's invariant observation
     dims (`TaskSpec.invariant_obs`: Run's 0.1 x along the corridor, none on
@@ -267,7 +241,44 @@ class _Run(NamedTuple):
 
 
 def make_train(loop: LoopConfig, h: HIROConfig, env, shield: Shield) -> Trainer:
-    """HIRO (and safe-HIRO with an enabled shield): pure per-seed functions of a run."""
+    """HIRO (and safe-HIRO with an enabled shield): pure per-seed functions of a run.
+
+    Two TD3 levels (`shrl_jax.algos.td3.TD3`), vmapped over seeds like every
+    algorithm:
+
+    * The high level acts every `c` env steps and at every episode start. Its action
+      is a goal: a relative target on the goal dims obs[0:2] (0.1 * the agent's xy in
+      metres), in the goal set `goal_shape`: +-`goal_range` per dim (box), or within
+      `goal_range` of the agent (disc, polar: its TD3 acts in the unit box,
+      `hiro_goals.goal_from_action`). Between decisions the goal moves with the agent
+      (HIRO eq. 3): g_{t+1} = s_t + g_t - s_{t+1} on the goal dims.
+    * The low level observes (s, g), acts in the env and is rewarded
+      r_t = -sqrt(||s_t + g_t - s_{t+1}||^2 + 1e-10) (times low_reward_scale). Its
+      next goal always follows the goal transition, also where the high level
+      re-decides (as HIRO's code stores it: the re-decision is the high level's
+      business). s_{t+1} is `info["final_obs"]`, the true next obs, at an episode's
+      last step.
+    * The high level stores one window of up to c steps (an episode end cuts it
+      short): (s_t, g_t, R, s_{t+c}, terminal, the states and raw low actions of the
+      window), with R = high_reward_scale * sum_i (R_{t+i} - eta * ||a_{t+i} -
+      a*_{t+i}||), the paper's shaped reward (eq. 4); plain HIRO has a* = a.
+    * Off-policy correction (`relabel`): every sampled high batch is relabelled with
+      the current low policy: of the stored g, s_{t+c} - s_t and Gaussian draws around
+      it, the goal under which mu_lo best reproduces the window's actions replaces g.
+    * safe-HIRO: the shield (`shrl_jax.safety.shield`) projects the low level's raw
+      action a; the env executes a*, both buffers keep the raw a (what relabelling
+      compares with mu_lo), and the high reward pays eta * ||a - a*||.
+
+    Updates: `hiro.low.updates_per_step` low updates every trainer step and
+    `hiro.high.updates_per_step` high updates every c steps, each level after its own
+    `warmup_steps` of uniform random actions or goals. Each level reports its update
+    count (`train/updates_low`, `train/updates_high`: 1 on steps it updated), over
+    whose steps the diagnostics average its `*_low` / `*_high` metrics
+    (`loop.update_count_key`).
+    Replay buffers are capped at what the run can fill (`low_capacity`,
+    `high_capacity`). The goal ranges and the defaults' measurements: docs/results.md
+    ("HIRO's defaults").
+    """
     obs_size, act_size = env.observation_size, env.action_size
     if obs_size < GOAL_DIMS:
         raise ValueError(f"HIRO needs obs with at least {GOAL_DIMS} dims, got {obs_size}")

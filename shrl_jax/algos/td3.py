@@ -1,27 +1,8 @@
 """TD3 (Fujimoto et al. 2018) as pure functions over a pytree state: init, act, update.
 
-Twin critics, target policy smoothing (noise N(0, 0.2) clipped to +-0.5, in action units
-scaled by the action's half-range), actor and target updates every `policy_delay` critic
-updates, Polyak targets with `tau`.
-
-The critic regresses onto (TD3 paper, eq. 10; terminal = 1 only on a true termination,
-never on a time-limit truncation)::
-
-    y = r + gamma * (1 - terminal) * min_j Q'_j(s', clip(pi'(s') + eps, lo, hi)),
-    eps = clip(N(0, sigma), -c, c)
-
-and the actor ascends Q_1(s, pi(s)) (deterministic policy gradient). The critic loss is
-the squared error (TD3 paper) or, with `critic_loss="huber"`, twice the Huber loss with
-delta 1 (HIRO's TF code): the squared error for |error| <= 1, 2 |error| - 1 beyond.
-
-Defaults (`TD3Config`), chosen for CPU speed where they still learn: 64-64 ReLU networks
-(the tasks have 7-8 observation dims and 2 action dims; HIRO's 300-300 costs ~20x the
-flops per update, and updates dominate a step: the env step is a small part), batch 256
-and MSE critic loss (the TD3 paper), one update per env step (the paper's ratio; with
-num_envs > 1 raise `updates_per_step` to keep it), critic lr 1e-3 (paper) and actor lr
-3e-4 (the paper's 1e-4 learns slowly with small networks and short CPU budgets; SB3 and
-CleanRL use 3e-4), exploration noise 0.1 of the half-range (TD3 paper; HIRO's TF code uses
-1.0 in env units) and 2,500 warm-up steps of uniform random actions.
+The off-policy learner of td3 and safe_td3, and of both HIRO levels
+(`shrl_jax.algos.hiro`): `TD3` is one agent's networks and update, `TD3Config` its
+hyperparameters (defaults chosen for CPU speed), and `make_train` the td3 trainer.
 """
 
 from __future__ import annotations
@@ -53,7 +34,17 @@ CRITIC_LOSSES = ("mse", "huber")
 
 @dataclasses.dataclass(frozen=True)
 class TD3Config:
-    """TD3's hyperparameters (defaults chosen for CPU speed; see the module docstring)."""
+    """TD3's hyperparameters, the defaults chosen for CPU speed where they still learn.
+
+    64-64 ReLU networks (the tasks have 7-8 observation dims and 2 action dims; HIRO's
+    300-300 costs ~20x the flops per update, and updates dominate a step: the env step
+    is a small part), batch 256 and MSE critic loss (the TD3 paper), one update per env
+    step (the paper's ratio; with num_envs > 1 raise `updates_per_step` to keep it),
+    critic lr 1e-3 (paper) and actor lr 3e-4 (the paper's 1e-4 learns slowly with small
+    networks and short CPU budgets; SB3 and CleanRL use 3e-4), exploration noise 0.1 of
+    the half-range (TD3 paper; HIRO's TF code uses 1.0 in env units) and 2,500 warm-up
+    steps of uniform random actions.
+    """
 
     hidden: tuple[int, ...] = (64, 64)
     """Hidden layer widths of actor and critics (ReLU). The paper's HIRO uses 300-300."""
@@ -133,7 +124,22 @@ class TD3State:
 
 
 class TD3:
-    """TD3 for one agent; `low`/`high` are the action bounds (arrays of [action_size])."""
+    """TD3 for one agent; `low`/`high` are the action bounds (arrays of [action_size]).
+
+    Twin critics, target policy smoothing (noise N(0, 0.2) clipped to +-0.5, in action
+    units scaled by the action's half-range), actor and target updates every
+    `policy_delay` critic updates, Polyak targets with `tau`. The critic regresses onto
+    (TD3 paper, eq. 10; terminal = 1 only on a true termination, never on a time-limit
+    truncation)::
+
+        y = r + gamma * (1 - terminal) * min_j Q'_j(s', clip(pi'(s') + eps, lo, hi)),
+        eps = clip(N(0, sigma), -c, c)
+
+    and the actor ascends Q_1(s, pi(s)) (deterministic policy gradient). The critic loss
+    is the squared error (TD3 paper) or, with `critic_loss="huber"`, twice the Huber
+    loss with delta 1 (HIRO's TF code): the squared error for |error| <= 1,
+    2 |error| - 1 beyond.
+    """
 
     def __init__(
         self,

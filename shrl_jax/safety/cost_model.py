@@ -1,57 +1,10 @@
 """Learned linear cost models of the safety layer (Dalal et al. 2018; paper sec. 4.2).
 
-For each task the paper linearises the next step's constraint values in the action
-(paper eq. 2)::
-
-    c_i(s') ~ c_i(s) + g_i(s)^T a,     g(s) = f_w(s) in R^{K x A},
-
-with ``f_w`` an MLP ([64, 64] ReLU + dropout, a *linear* output layer) fitted by
-minimising the squared error of that prediction over transitions ``(s, a, c, c')``
-collected with uniformly random actions (500,000 per model, Adam 1e-3, 10 epochs,
-batch 512; paper section 5.2). The safety layer then projects actions with
-``shrl_jax.safety.projection.project(a, c, g, h)`` (paper eq. 3), ``h = 0`` being the wall.
-
-Usage::
-
-    model, params, report = cost_training.load_or_train("ball_run", "original", CostModelConfig())
-    g = model.predict(params, obs)                 # [K, A], pure, vmappable, no dropout
-    a_safe, correction = model.project(params, obs, c, action)  # h = 0: the wall
-
-Pieces: here the config, :class:`CostNet` and :class:`CostModel` (the network and the
-pure prediction API); `cost_data.Collector` (one jitted ``lax.scan`` chunk of random
-actions; transitions never cross an episode restart); `cost_training.make_train` (the
-whole fit as one jitted function), `cost_training.evaluate` (MSE and sign agreement on
-held-out transitions) and `cost_training.load_or_train`; `cost_cache` (orbax entries
-keyed by task, preset, config and env).
-
-Two choices the paper leaves open, both fixed linear reparametrisations that keep
-the model exactly eq. 2 (``normalize=True``): inputs are standardised with the
-training data's mean and std, and each constraint's output is scaled by the
-data's RMS cost change per unit of action. The per-step cost changes are tiny (the
-ball moves ~2 mm per action unit in one step of 1/60 s, so |g| ~ 2e-3), and the scale
-keeps the network's outputs O(1), so that Adam's ~1e-3 steps per weight are small
-against them.
-
-One extension, off by default (``drift=False`` is the paper): the random-action data
-shows that most of ``c' - c`` is the action-independent drift of the current
-velocity, which eq. 2 has no term for. With ``drift=True`` the network also
-outputs ``b(s)`` and the model is ``c' ~ c + b(s) + g(s)^T a``; the safety layer
-then projects with ``c + b`` in place of ``c`` (:meth:`CostModel.project` does it).
-
-Data coverage (``spawn``): from the tasks' own starts, random actions seldom reach a
-wall (the car never does); ``spawn="wide"`` starts the data episodes across the
-walls instead (:class:`WideSpawn`). ``spawn="env"`` is the default. Input domain
-(``drop_invariant``, off by default): the Run data stay within metres of the origin
-along the corridor while policies run far along it; leaving x out of the input makes
-the model the same at every x, as the constraint is (:func:`invariant_inputs`).
-
-Beyond the paper's one-step model, two options (off by default): ``ensemble=N`` fits N
-members, each on a bootstrap resample of the data, whose mean is the model and whose
-disagreement at the proposed action, sigma(s, a), widens the safety layer's margin
-(the shield projects onto ``c + b + g x + kappa sigma <= h``, a shift of h, so the
-projection stays exact); ``horizon=H`` fits the same linear form to the largest
-constraint value over the next H steps with the action held for all of them (the data
-hold each random action for H steps), so the layer brakes while braking still helps.
+The safety layer needs, per task, how the next step's constraint values change with the
+action. This module holds that model's settings (`CostModelConfig`), its network
+(`CostNet`) and its pure prediction API (`CostModel`: paper eq. 2, and the projection of
+eq. 3 with it); collecting its data is `cost_data`'s, fitting and evaluating it
+`cost_training`'s, and caching it `cost_cache`'s.
 """
 
 from __future__ import annotations
@@ -102,7 +55,35 @@ def invariant_inputs(task_name: str) -> tuple[int, ...]:
 # --------------------------------------------------------------------------- config
 @dataclasses.dataclass(frozen=True)
 class CostModelConfig:
-    """Data, network and training settings of one cost model (paper section 5.2)."""
+    """Data, network and training settings of one cost model (paper section 5.2).
+
+    The paper's model (`CostModel`) is an MLP ([64, 64] ReLU + dropout, a *linear*
+    output layer) fitted by minimising the squared error of its eq. 2 prediction over
+    transitions ``(s, a, c, c')`` collected with uniformly random actions (500,000 per
+    model, Adam 1e-3, 10 epochs, batch 512; paper section 5.2): the defaults below.
+
+    Data coverage (``spawn``): from the tasks' own starts, random actions seldom reach a
+    wall (the car never does); ``spawn="wide"`` starts the data episodes across the
+    walls instead (`cost_data.WideSpawn`). ``spawn="env"`` is the default. Input domain
+    (``drop_invariant``, off by default): the Run data stay within metres of the origin
+    along the corridor while policies run far along it; leaving x out of the input makes
+    the model the same at every x, as the constraint is (:func:`invariant_inputs`).
+
+    One extension, off by default (``drift=False`` is the paper): the random-action data
+    show that most of ``c' - c`` is the action-independent drift of the current
+    velocity, which eq. 2 has no term for. With ``drift=True`` the network also outputs
+    ``b(s)`` and the model is ``c' ~ c + b(s) + g(s)^T a``; the safety layer then
+    projects with ``c + b`` in place of ``c`` (:meth:`CostModel.project` does it).
+
+    Beyond the paper's one-step model, two options (off by default): ``ensemble=N`` fits
+    N members, each on a bootstrap resample of the data, whose mean is the model and
+    whose disagreement at the proposed action, sigma(s, a), widens the safety layer's
+    margin (the shield projects onto ``c + b + g x + kappa sigma <= h``, a shift of h,
+    so the projection stays exact); ``horizon=H`` fits the same linear form to the
+    largest constraint value over the next H steps with the action held for all of them
+    (the data hold each random action for H steps), so the layer brakes while braking
+    still helps.
+    """
 
     samples: int = 500_000
     """Training transitions from uniformly random actions (paper: 500,000 per model)."""
@@ -242,9 +223,28 @@ def linear_cost_loss(
 class CostModel:
     """Static description of a cost model; its methods are pure functions of params.
 
+    For each task the paper linearises the next step's constraint values in the action
+    (paper eq. 2)::
+
+        c_i(s') ~ c_i(s) + g_i(s)^T a,     g(s) = f_w(s) in R^{K x A},
+
+    with ``f_w`` the network `CostNet` (how it is fitted: `CostModelConfig`). The safety
+    layer then projects actions with ``shrl_jax.safety.projection.project(a, c, g, h)``
+    (paper eq. 3), ``h = 0`` being the wall. Usage::
+
+        model, params, report = cost_training.load_or_train("ball_run", "original", CostModelConfig())
+        g = model.predict(params, obs)                 # [K, A], pure, vmappable, no dropout
+        a_safe, correction = model.project(params, obs, c, action)  # h = 0: the wall
+
     ``params`` is a dict: ``net`` (the flax parameters), ``obs_mean`` / ``obs_std``
     [obs_dim] (input standardisation) and ``out_scale`` [K] (output scale); the last
-    three are fixed from the training data, not trained.
+    three are fixed from the training data, not trained. They are two choices the paper
+    leaves open, both fixed linear reparametrisations that keep the model exactly eq. 2
+    (``normalize=True``): inputs are standardised with the training data's mean and std,
+    and each constraint's output is scaled by the data's RMS cost change per unit of
+    action. The per-step cost changes are tiny (the ball moves ~2 mm per action unit in
+    one step of 1/60 s, so |g| ~ 2e-3), and the scale keeps the network's outputs O(1),
+    so that Adam's ~1e-3 steps per weight are small against them.
     """
 
     obs_size: int

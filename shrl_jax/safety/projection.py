@@ -1,29 +1,10 @@
 """Safety-layer action projection (Dalal et al. 2018; paper section 4.2, eq. 3).
 
-Given a linearised cost model ``c_i(s') ~ c_i(s) + g_i(s)^T a`` (paper eq. 2) with
-``K`` constraints, the safe action is the Euclidean projection of the proposed
-action ``a`` onto the polyhedron of actions that keep every predicted cost under
-its threshold (paper eq. 3)::
-
-    a* = argmin_x 1/2 ||x - a||^2   s.t.   c_i + g_i^T x <= h_i,  i = 1..K.
-
-The correction fed to the high level (paper section 4.3, eq. 4) is ``||a - a*||``.
-
-The closed form of Dalal et al. (``lambda_i = max(0, (g_i^T a + c_i - h_i) /
-(g_i^T g_i + eps))``, ``a* = a - lambda_{i*} g_{i*}``) is exact only while a single
-constraint is active. This module solves the small QP exactly for any active set by
-enumerating all ``2^K`` candidate active sets (see :func:`project_with_info`); with
-one active constraint its answer coincides with that closed form.
-
-Action bounds are deliberately *not* applied by :func:`project`: it ignores them.
-The caller decides what bounds mean (clip before projecting, clip after and accept
-that clipping can re-violate a constraint, or add the bounds as extra rows of
-``g``: a bound ``x_j <= u`` is the row ``g = e_j, c = 0, h = u``, which makes the
-projection respect it exactly). :func:`project_into_box` does the last for an env
-that clips actions to a box, and handles the case where no action in the box is safe.
-
-All functions are pure ``jax.numpy``, have static shapes, and can be ``jit``-ed and
-``vmap``-ed. ``project_batch`` is ``jax.vmap(project)``.
+The safe action is the Euclidean projection of the proposed action onto the actions
+whose linearised next costs stay under their thresholds; this module solves that small
+QP exactly for any set of active constraints (:func:`project_with_info`,
+:func:`project`), and within an action box (:func:`project_into_box`). All functions are
+pure ``jax.numpy`` with static shapes, ``jit``- and ``vmap``-able.
 """
 
 from __future__ import annotations
@@ -238,6 +219,12 @@ def project_with_info(
     """Exact safety-layer projection (paper eq. 3) with diagnostics:
     ``min_x 1/2 ||x - a||^2  s.t.  c_i + g_i^T x <= h_i`` for one action.
 
+    The closed form of Dalal et al. (``lambda_i = max(0, (g_i^T a + c_i - h_i) /
+    (g_i^T g_i + eps))``, ``a* = a - lambda_{i*} g_{i*}``) is exact only while a single
+    constraint is active. This function solves the small QP exactly for any active set
+    by enumerating the candidate active sets (below); with one active constraint its
+    answer coincides with that closed form.
+
     Args: action [A]; c [K] current costs; g [K, A] cost gradients (the cost model,
     paper eq. 2); h [K] or scalar thresholds; rows with ``||g_i|| <= zero_tol`` are
     constant in x; ``infeasible_fallback=False`` skips the fall-back below (for callers
@@ -423,11 +410,27 @@ def project(
 ) -> tuple[jax.Array, jax.Array]:
     """Safe action and correction ``(a*, ||a - a*||)`` for one action (paper eq. 3).
 
+    Given a linearised cost model ``c_i(s') ~ c_i(s) + g_i(s)^T a`` (paper eq. 2) with
+    ``K`` constraints, the safe action is the Euclidean projection of the proposed
+    action ``a`` onto the polyhedron of actions that keep every predicted cost under
+    its threshold (paper eq. 3)::
+
+        a* = argmin_x 1/2 ||x - a||^2   s.t.   c_i + g_i^T x <= h_i,  i = 1..K.
+
+    The correction fed to the high level (paper section 4.3, eq. 4) is ``||a - a*||``.
+
     ``action`` [A], ``c`` [K], ``g`` [K, A], ``h`` [K] (or scalar). Exact for any
     number of simultaneously active constraints; a safe action comes back
-    unchanged with correction 0.0. Action bounds are ignored (no clipping). See
-    :func:`project_with_info` for the method, the infeasible and non-finite cases,
-    and the flags a trainer may want to log.
+    unchanged with correction 0.0. See :func:`project_with_info` for the method, the
+    infeasible and non-finite cases, and the flags a trainer may want to log.
+
+    Action bounds are deliberately *not* applied: they are ignored (no clipping). The
+    caller decides what bounds mean (clip before projecting, clip after and accept
+    that clipping can re-violate a constraint, or add the bounds as extra rows of
+    ``g``: a bound ``x_j <= u`` is the row ``g = e_j, c = 0, h = u``, which makes the
+    projection respect it exactly). :func:`project_into_box` does the last for an env
+    that clips actions to a box, and handles the case where no action in the box is
+    safe.
     """
     info = project_with_info(action, c, g, h)
     return info.safe_action, info.correction

@@ -1,29 +1,10 @@
 """The safety layer between a policy and the env, shared by every `safe_*` algorithm.
 
-A `Shield` holds a task's learned linear cost model (paper eq. 2, `shrl_jax.safety.cost_model`)
-and projects each proposed action onto the actions whose predicted next constraint
-values stay at or under h (paper eq. 3, `shrl_jax.safety.projection`), within the env's
-action box (`envs_mjx.env.ACTION_BOUND`)::
-
-    a* = argmin_{x in [-1,1]^A} 1/2 ||x - clip(a)||^2  s.t.  c_i(s) + g_i(s)^T x <= h
-    correction = ||clip(a) - a*||                       (paper sec. 4.3, eq. 4)
-
-Where no action in the box is safe, as much of the unbounded correction as fits in the
-box is executed (`safety/box_infeasible` counts it); `safety.bounds=clip` is the paper's
-project-then-clip. Two extensions beyond the paper, off by default: an ensemble cost
-model (`safety.cost_model.ensemble=5 safety.kappa=1`) moves each wall in by kappa times
-its members' spread at the proposed action, `h - kappa sigma_i(s, clip(a))` (a shift of
-h, so the projection stays exact; `safety/margin` logs it), and a horizon model
-(`safety.cost_model.horizon=10`) makes c + b + g x the largest cost over the next H steps
-with x held, so the layer starts braking while braking is still possible. The default cost model adds a drift term, wide-spawn data and
-leaves Run's x out of its input (`safety.cost_model.drift=false
-safety.cost_model.spawn=env safety.cost_model.drop_invariant=false` is the paper's;
-`safety.layer=paper` sets all of it and `safety.bounds=clip`, `LAYERS`).
-Why these defaults differ from the paper: docs/safety-layer.md ("The projection and the two named layers", "Cost models").
-
-`make_shield(cfg, env)` gives an enabled shield for `safe_*` names (the cost model from
-`cost_training.load_or_train`'s cache, trained on first use) and a disabled one otherwise,
-which passes actions through with correction 0 and the same metric keys.
+A `Shield` holds a task's learned linear cost model (`shrl_jax.safety.cost_model`) and
+projects each proposed action onto the actions it predicts safe, within the env's action
+box (`shrl_jax.safety.projection`); `SafetyConfig` is its settings (`safety.*`) and
+`make_shield` builds it for a run. The narrative and why the defaults differ from the
+paper: docs/safety-layer.md.
 """
 
 from __future__ import annotations
@@ -44,7 +25,20 @@ SAFE_PREFIX = "safe_"
 
 @dataclasses.dataclass(frozen=True)
 class SafetyConfig:
-    """The safety layer of the safe_* algorithms (paper sec. 4.2)."""
+    """The safety layer of the safe_* algorithms (paper sec. 4.2).
+
+    ``bounds="box"`` projects within the action box (`Shield`); ``bounds=clip`` is the
+    paper's project-then-clip. Two extensions beyond the paper, off by default: an
+    ensemble cost model (`safety.cost_model.ensemble=5 safety.kappa=1`) moves each wall
+    in by kappa times its members' spread at the proposed action, and a horizon model
+    (`safety.cost_model.horizon=10`) predicts the largest cost over the next H steps.
+    The default cost model adds a drift term, wide-spawn data and leaves Run's x out of
+    its input (`safety.cost_model.drift=false safety.cost_model.spawn=env
+    safety.cost_model.drop_invariant=false` is the paper's; `safety.layer=paper` sets
+    all of it and `safety.bounds=clip`, `LAYERS`). Why these defaults differ from the
+    paper: docs/safety-layer.md ("The projection and the two named layers", "Cost
+    models").
+    """
 
     threshold: float = 0.0
     """h: every predicted next constraint value must stay <= h (0: at the wall)."""
@@ -123,7 +117,24 @@ def validate(cfg: SafetyConfig) -> None:
 
 
 class Shield(NamedTuple):
-    """A (possibly disabled) safety layer; `apply` is pure and works on any batch shape."""
+    """A (possibly disabled) safety layer; `apply` is pure and works on any batch shape.
+
+    It projects each proposed action onto the actions whose predicted next constraint
+    values stay at or under h (paper eq. 2 and 3), within the env's action box
+    (`envs_mjx.env.ACTION_BOUND`)::
+
+        a* = argmin_{x in [-1,1]^A} 1/2 ||x - clip(a)||^2  s.t.  c_i(s) + g_i(s)^T x <= h
+        correction = ||clip(a) - a*||                       (paper sec. 4.3, eq. 4)
+
+    Where no action in the box is safe, as much of the unbounded correction as fits in
+    the box is executed (`safety/box_infeasible` counts it); `bounds="clip"` is the
+    paper's project-then-clip. With an ensemble cost model and `kappa` > 0, each wall
+    moves in by kappa times the members' spread at the proposed action, ``h - kappa
+    sigma_i(s, clip(a))`` (a shift of h, so the projection stays exact; `safety/margin`
+    logs it). With a horizon model, c + b + g x is the largest cost over the next H
+    steps with x held, so the layer starts braking while braking is still possible.
+    A disabled shield passes actions through with correction 0 and the same metric keys.
+    """
 
     model: CostModel | None
     """The cost model (None: disabled)."""
@@ -223,7 +234,9 @@ def check_task(algo: str, env_name: str) -> None:
 def make_shield(cfg, env, log=None) -> Shield:
     """The shield of a run config: enabled for `safe_*` algorithms, else disabled.
 
-    Raises ValueError for a safe algorithm on an env without constraints (the probes).
+    An enabled shield's cost model comes from `cost_training.load_or_train`'s cache,
+    trained on first use. Raises ValueError for a safe algorithm on an env without
+    constraints (the probes).
     """
     if not is_safe(cfg.algo):
         return Shield.disabled(env.action_size)
