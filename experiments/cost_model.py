@@ -31,14 +31,17 @@ OWN_DOCS = {
 default and its doc (the config is the one place they are declared)."""
 
 
-def parse(argv: list[str]) -> tuple[dict, object]:
-    """(the command's own options, the CostModelConfig) of the command line."""
+def parse(argv: list[str], extra: dict | None = None,
+          extra_docs: dict | None = None) -> tuple[dict, object]:
+    """(the command's own options, the CostModelConfig) of the command line. `extra`
+    (with `extra_docs`) adds options of a command built on this one (the benchmark's)."""
     from shrl_jax import configs
     from shrl_jax.safety.cost_model import SPAWNS, CostModelConfig
 
+    own = {**OWN_DEFAULTS, **(extra or {})}
     values, docs = configs.flatten(CostModelConfig())
     opts = parse_overrides(
-        argv, {**OWN_DEFAULTS, **values}, {**OWN_DOCS, **docs},
+        argv, {**own, **values}, {**OWN_DOCS, **(extra_docs or {}), **docs},
         {"env": (*ENVS, "all"), "preset": PRESETS, "spawn": SPAWNS},
     )
     config = configs.unflatten(CostModelConfig(), {k: opts[k] for k in values})
@@ -46,7 +49,7 @@ def parse(argv: list[str]) -> tuple[dict, object]:
         config.validate()
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
-    return {k: opts[k] for k in OWN_DEFAULTS}, config
+    return {k: opts[k] for k in own}, config
 
 
 def _pct(x) -> str:

@@ -1,17 +1,23 @@
-"""`python -m experiments.bench [envs|safety|trainers|all] [quick=true]`: measures and writes
+"""`python -m experiments.bench [envs|safety|cost_models|trainers|all] [quick=true]`: measures and writes
 the sections of BENCHMARKS.md (every section carries its command and machine)."""
 
 from __future__ import annotations
 
 import sys
 
+from experiments.bench.cost_models import bench_cost_models
 from experiments.bench.envs import bench_envs
 from experiments.bench.report import BENCH_FILE, write_section
 from experiments.bench.safety import bench_safety
 from experiments.bench.trainers import bench_trainers
 from experiments.cli import HELP_WORDS, parse_overrides
 
-SECTIONS = {"safety": bench_safety, "envs": bench_envs, "trainers": bench_trainers}
+SECTIONS = {
+    "safety": bench_safety,
+    "envs": bench_envs,
+    "cost_models": bench_cost_models,
+    "trainers": bench_trainers,
+}
 TARGETS = (*SECTIONS, "all")
 
 
