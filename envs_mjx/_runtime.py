@@ -81,6 +81,10 @@ def _triangular_solve_lowering(ctx, a, b, **params):
     return linalg._triangular_solve_lowering(ctx, a, b, **params)
 
 
+# jax's generic LU is a loop of row operations with triangular solves (above).
+_lu_lowering = mlir.lower_fun(linalg._lu_python, multiple_results=True)
+
+
 def use_native_linalg() -> bool:
     """Registers the non-LAPACK CPU lowerings (idempotent). Returns whether they are in use."""
     global _applied
@@ -91,11 +95,7 @@ def use_native_linalg() -> bool:
         mlir.register_lowering(
             linalg.triangular_solve_p, _triangular_solve_lowering, platform="cpu"
         )
-        # jax's generic LU is a loop of row operations with triangular solves (above).
-        mlir.register_lowering(
-            linalg.lu_p, mlir.lower_fun(linalg._lu_python, multiple_results=True),
-            platform="cpu",
-        )
+        mlir.register_lowering(linalg.lu_p, _lu_lowering, platform="cpu")
         _applied = True
     return True
 

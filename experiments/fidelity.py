@@ -31,6 +31,10 @@ FULL_LOCK_TURNS = ("car_run_turn_m1_p1", "car_run_turn_m1_m1", "car_run_turn_p1_
                    "car_run_turn_p1_m1")
 RUN_UP_S = 4 / 3
 """Seconds of a full-lock turn left out of its circle fit: the run-up to the steady turn."""
+FULL_OPTIMISATION = {"xla_backend_optimization_level": 3}
+"""XLA's options for the replays: its default, full optimisation, whatever XLA_FLAGS say
+(the test suite compiles its other programs unoptimised), so that every fidelity figure
+is of the programs a user's run compiles."""
 STACKED = ("_resets", "_wall_hits", "_jitter", "_gaussian")
 """File endings of what is not a single episode from a fresh env (resets, stacked episodes)."""
 
@@ -72,7 +76,7 @@ def make_replay(env):
         _, (pos, rew, cost) = jax.lax.scan(body, state, actions)
         return jnp.concatenate([env.agent_position(state)[None], pos]), rew, cost
 
-    return jax.jit(replay)
+    return jax.jit(replay, compiler_options=FULL_OPTIMISATION)
 
 
 def path_lengths(pos: np.ndarray) -> np.ndarray:
@@ -109,7 +113,9 @@ def rebound_ratios(pos: np.ndarray) -> np.ndarray:
 def replay_stacked(env, replay, stacked, model=None) -> np.ndarray:
     """Our positions [N, T+1, 3] over stacked episodes from one spawn (tests/data:
     ball_circle_wall_hits.npz, car_run_jitter.npz)."""
-    run = jax.jit(jax.vmap(lambda a: replay(spawn_qpos(env, stacked), a, model)[0]))
+    one = getattr(replay, "__wrapped__", replay)  # jit's compiler options: top level only
+    run = jax.jit(jax.vmap(lambda a: one(spawn_qpos(env, stacked), a, model)[0]),
+                  compiler_options=FULL_OPTIMISATION)
     return np.asarray(run(jnp.asarray(stacked["actions"], jnp.float32)))
 
 

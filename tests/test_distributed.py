@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import SUBPROCESS_XLA_FLAGS
+from tests.conftest import TEST_XLA_FLAGS
 
 ARGS = [
     "env=probe_bandit",
@@ -40,7 +40,7 @@ def _env(devices: int) -> dict:
     env.setdefault(
         "JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".jax_cache")
     )
-    env["XLA_FLAGS"] = SUBPROCESS_XLA_FLAGS
+    env["XLA_FLAGS"] = TEST_XLA_FLAGS
     env["JAX_NUM_CPU_DEVICES"] = str(devices)
     return env
 

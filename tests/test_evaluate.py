@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from tests.conftest import SUBPROCESS_XLA_FLAGS
+from tests.conftest import TEST_XLA_FLAGS
 
 PROBE_RUN = ["env=probe_bandit", "algo=trpo", "seeds=2", "num_envs=16", "steps=8192",
              "chunk_steps=4096", "trpo.rollout_steps=16", "trpo.hidden=16,16"]
@@ -21,7 +21,7 @@ def _cli(*args, timeout=300):
     return subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True,
                           timeout=timeout,
                           env={**os.environ, "MUJOCO_GL": "egl",
-                               "XLA_FLAGS": SUBPROCESS_XLA_FLAGS})
+                               "XLA_FLAGS": TEST_XLA_FLAGS})
 
 
 @pytest.fixture(scope="module")

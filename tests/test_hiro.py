@@ -497,8 +497,9 @@ def test_safe_hiro_executes_the_projection_and_stores_the_raw_action(run):
     raw = log["raw"]
     # c(s) of the state acted in: the echo of the previous executed action (0 at reset).
     c = np.stack([log["obs"][:, 3], -log["obs"][:, 3]], axis=-1)
-    g, _ = shield.model.apply(shield.params, jnp.asarray(log["obs"]))
-    info = jax.vmap(safety_layer.project_into_box)(
+    g, _ = jax.jit(shield.model.apply)(shield.params, jnp.asarray(log["obs"]))
+    # Compiled (eager, the vmapped box projection dispatched op by op: about a minute).
+    info = jax.jit(jax.vmap(safety_layer.project_into_box))(
         jnp.asarray(raw), jnp.asarray(c), g, jnp.zeros_like(jnp.asarray(c))
     )
     # (atol: the compiled trainer and this eager call round the QP differently, by how

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from experiments import run as run_cli
+from tests.conftest import TEST_XLA_FLAGS
 
 ARGS = [
     "env=probe_bandit",
@@ -41,10 +42,10 @@ def _env(devices: int = 1) -> dict:
         "JAX_COMPILATION_CACHE_DIR",
         str(Path(__file__).resolve().parents[1] / ".jax_cache"),
     )
-    # Optimised as in-process runs are: tests here compare the two row for row.
-    env.pop("XLA_FLAGS", None)
+    # Compiled as the in-process runs are: tests here compare the two row for row.
+    env["XLA_FLAGS"] = TEST_XLA_FLAGS
     if devices > 1:
-        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+        env["XLA_FLAGS"] += f" --xla_force_host_platform_device_count={devices}"
     return env
 
 

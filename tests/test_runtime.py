@@ -14,6 +14,9 @@ import pytest
 
 import envs_mjx
 from envs_mjx import _runtime
+from jax._src.interpreters import mlir
+from jax.extend.core import jaxprs_in_params
+from jax._src.lax import linalg
 
 N = 5000  # jax-ml/jax#39352: jaxlib 0.10.2's arctan was wrong for arrays of >= 50 elements
 
@@ -90,18 +93,40 @@ def test_solves_and_gradients_match_numpy_without_lapack_calls():
                                rtol=1e-4, atol=1e-5)
 
 
+def _primitives(jaxpr) -> set[str]:
+    """Every primitive of a jaxpr, its sub-jaxprs' (scan, while, cond, pjit) included."""
+    names = set()
+    for eqn in jaxpr.eqns:
+        names.add(eqn.primitive.name)
+        for sub in jaxprs_in_params(eqn.params):
+            names |= _primitives(sub)
+    return names
+
+
+LAPACK_BACKED = {"cholesky", "triangular_solve", "lu", "qr", "householder_product", "eig",
+                 "eigh", "svd", "schur", "hessenberg", "tridiagonal", "tridiagonal_solve"}
+"""jax.lax.linalg's primitives, which jaxlib lowers to LAPACK kernels on CPU."""
+
+
 def test_batched_physics_step_has_no_lapack_call():
     """MJX's Newton solver and mass matrix factor with cho_factor: none of it may reach
-    jaxlib's LAPACK kernels, whose batch split over the thread pool wedges."""
+    jaxlib's LAPACK kernels, whose batch split over the thread pool wedges. The step's
+    linear algebra is only what `_runtime` lowers without LAPACK (those lowerings are
+    checked to emit no LAPACK call above), and the CPU lowerings in use are its own.
+    (Lowering the whole car step to text took 70 s; its jaxpr takes seconds.)"""
     assert _runtime.use_native_linalg()
     env = envs_mjx.make("car_run", backend="mjx")
     # Traced only (shapes, no execution): an eager vmapped MJX reset dispatches op by op
     # and took minutes.
     states = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.key(0), 8))
     actions = jax.ShapeDtypeStruct((8, 2), jnp.float32)
-    text = jax.jit(jax.vmap(env.step)).lower(states, actions).as_text()
-    assert "lapack" not in text and "cholesky" in jax.make_jaxpr(jax.vmap(env.step))(
-        states, actions).pretty_print()
+    used = _primitives(jax.make_jaxpr(jax.vmap(env.step))(states, actions).jaxpr)
+    linalg_used = used & LAPACK_BACKED
+    assert "cholesky" in linalg_used and linalg_used <= {"cholesky", "triangular_solve", "lu"}
+    cpu = mlir._platform_specific_lowerings["cpu"]
+    assert cpu[linalg.cholesky_p].rule is _runtime._cholesky_lowering
+    assert cpu[linalg.triangular_solve_p].rule is _runtime._triangular_solve_lowering
+    assert cpu[linalg.lu_p].rule is _runtime._lu_lowering
 
 
 def _devices(env_extra: dict, code: str = "from experiments import runtime; "

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from experiments import sweep
-from tests.conftest import SUBPROCESS_XLA_FLAGS
+from tests.conftest import TEST_XLA_FLAGS
 
 TINY = [
     "algos=td3",
@@ -37,7 +37,7 @@ def _env() -> dict:
     env.setdefault(
         "JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".jax_cache")
     )
-    env["XLA_FLAGS"] = SUBPROCESS_XLA_FLAGS
+    env["XLA_FLAGS"] = TEST_XLA_FLAGS
     return env
 
 

@@ -20,7 +20,7 @@ import pytest
 
 import envs_mjx
 from envs_mjx import registry
-from tests.conftest import SUBPROCESS_XLA_FLAGS
+from tests.conftest import TEST_XLA_FLAGS
 
 NAME, GYM_ID = "ball_run_wide", "test/SafetyBallRunWide-v0"
 # The whole of the new task: one module, one registration.
@@ -173,7 +173,7 @@ def test_a_registered_task_trains_and_evaluates_through_the_cli(tmp_path):
     """)
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                        timeout=300, env={**os.environ, "MUJOCO_GL": "egl",
-                                         "XLA_FLAGS": SUBPROCESS_XLA_FLAGS})
+                                         "XLA_FLAGS": TEST_XLA_FLAGS})
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     config = json.loads((out / "config.json").read_text())
     assert (config["env"], config["preset"]) == (NAME, "original")

@@ -159,6 +159,8 @@ def test_line_search_takes_the_first_accepted_candidate_per_seed():
     )
     policies, m = jax.jit(jax.vmap(algo.policy_step))(states.policy, batches)
     one = jax.jit(algo.policy_step)
+    # Compiled once (eager, the per-seed checks below dispatched op by op: ~50 s).
+    dist, mean_kl, surrogate = jax.jit(algo.dist), jax.jit(algo.mean_kl), jax.jit(algo.surrogate)
     backtracks = np.asarray(m["train/backtracks"])
     assert (backtracks == 0).any() and ((backtracks > 0) & (backtracks < 10)).any(), backtracks
     for i in range(n):
@@ -174,9 +176,9 @@ def test_line_search_takes_the_first_accepted_candidate_per_seed():
         theta0, unravel = ravel_pytree(state.policy)
         full = (ravel_pytree(alone)[0] - theta0) / cfg.backtrack_coef**j
         larger = unravel(theta0 + cfg.backtrack_coef ** (j - 1) * full)
-        old = algo.dist(state.policy, batch.obs)
-        kl = float(algo.mean_kl(old, larger, batch.obs))
-        gain = float(algo.surrogate(larger, batch) - algo.surrogate(state.policy, batch))
+        old = dist(state.policy, batch.obs)
+        kl = float(mean_kl(old, larger, batch.obs))
+        gain = float(surrogate(larger, batch) - surrogate(state.policy, batch))
         assert kl > cfg.max_kl or gain <= 0.0, (i, j, kl, gain)
 
 
