@@ -27,7 +27,7 @@ from flax import struct
 from shrl_jax.algos import trpo
 from shrl_jax.algos.actor_critic import Batch, Rollout, make_batch
 from shrl_jax.algos.constraint import COST_METRICS, CostConfig, CostCritic, validate_cost
-from shrl_jax.algos.estimators import conjugate_gradient, gaussian_entropy
+from shrl_jax.algos.estimators import conjugate_gradient
 from shrl_jax.algos.on_policy import HoldsPolicy, Learner, on_policy_algorithm
 from shrl_jax.loop import LoopConfig
 
@@ -145,39 +145,20 @@ class CPO(trpo.TRPO):
         step = jnp.where(usable, step, 0.0)
         cost_room = jnp.maximum(-c, 0.0)
 
-        def candidate(carry):
-            j, _, _, _, _ = carry
-            th = theta0 + cfg.backtrack_coef ** j.astype(jnp.float32) * step
+        def accept(th):
             kl, gain = self.mean_kl(old, unravel(th), batch.obs), surr(th) - surr0
             cost_up = cost_surr(th) - cost0
             ok = usable & (kl <= cfg.max_kl) & (cost_up <= cost_room)
             # a reward gain is asked only of a feasible policy (c < 0)
             ok = ok & ((gain > 0.0) | (c >= 0.0))
             ok = ok & jnp.isfinite(kl) & jnp.isfinite(gain) & jnp.isfinite(cost_up)
-            return j + 1, ok, kl, gain, th
+            return ok, kl, gain
 
-        zero = jnp.zeros((), jnp.float32)
-        tries, accepted, kl, gain, tried = jax.lax.while_loop(
-            lambda cr: ~cr[1] & (cr[0] < cfg.backtrack_iters),
-            candidate,
-            (jnp.zeros((), jnp.int32), jnp.zeros((), bool), zero, zero, theta0),
-        )
-        theta = jnp.where(accepted, tried, theta0)
-        new_policy = unravel(theta)
-        metrics = {
-            "train/kl": jnp.where(accepted, kl, zero),
-            "train/step_accepted": accepted.astype(jnp.float32),
-            "train/surrogate_gain": jnp.where(accepted, gain, zero),
-            "train/backtracks": jnp.where(accepted, tries - 1, cfg.backtrack_iters).astype(
-                jnp.float32
-            ),
-            "train/cpo_case": case.astype(jnp.float32),
-            # 1 on a recovery step: averaged, the fraction of updates that were recoveries
-            # (cpo_case's mean mixes the three codes).
-            "train/cpo_recovery": (case == RECOVERY).astype(jnp.float32),
-            "train/entropy": jnp.mean(gaussian_entropy(new_policy["log_std"])),
-            "train/policy_std": jnp.mean(jnp.exp(new_policy["log_std"])),
-        }
+        new_policy, metrics = self.line_search(theta0, step, unravel, accept)
+        metrics["train/cpo_case"] = case.astype(jnp.float32)
+        # 1 on a recovery step: averaged, the fraction of updates that were recoveries
+        # (cpo_case's mean mixes the three codes).
+        metrics["train/cpo_recovery"] = (case == RECOVERY).astype(jnp.float32)
         return new_policy, metrics
 
 

@@ -141,13 +141,25 @@ class TRPO(GaussianActorCritic):
         scale = jnp.sqrt(2.0 * cfg.max_kl / jnp.where(usable, xhx, 1.0))
         full_step = jnp.where(usable, scale, 0.0) * jnp.where(usable, x, 0.0)
 
-        def candidate(carry):
-            """Tries coef^j of the full step; stops at the first that is accepted."""
-            j, _, _, _, _ = carry
-            th = theta0 + cfg.backtrack_coef ** j.astype(jnp.float32) * full_step
+        def accept(th):
             kl, gain = self.mean_kl(old, unravel(th), batch.obs), surr(th) - surr0
             ok = usable & (kl <= cfg.max_kl) & (gain > 0.0)
             ok = ok & jnp.isfinite(kl) & jnp.isfinite(gain)
+            return ok, kl, gain
+
+        return self.line_search(theta0, full_step, unravel, accept)
+
+    def line_search(self, theta0, step, unravel, accept) -> tuple[dict, dict]:
+        """Backtracking along `step` from theta0: coef^j of it for j = 0, 1, ... up to
+        backtrack_iters tries, the first that `accept(theta) -> (ok, kl, gain)` takes,
+        else theta0 (TRPO's and CPO's search, each with its own acceptance).
+        Returns (the policy, its step's metrics)."""
+        cfg = self.cfg
+
+        def candidate(carry):
+            j, _, _, _, _ = carry
+            th = theta0 + cfg.backtrack_coef ** j.astype(jnp.float32) * step
+            ok, kl, gain = accept(th)
             return j + 1, ok, kl, gain, th
 
         # A while loop, not all candidates at once: most steps are accepted at j = 0
