@@ -479,6 +479,30 @@ def test_windows_are_cut_by_episode_ends_and_every_reset_gets_a_fresh_goal(run):
     np.testing.assert_array_equal(same, ~restart)
 
 
+def test_a_truncated_window_is_terminal_only_when_asked():
+    """hiro.high_bootstraps_truncation: a window cut by the time limit is stored with
+    terminal 0 (bootstrapped) by default and 1 when false; a window that ends after c
+    steps inside an episode is 0 either way."""
+    from shrl_jax.algos import hiro
+
+    env = EchoProbe()
+    trainer = make_train(CFG, env, shield=Shield.disabled(2))
+    s = jax.tree.map(lambda x: x[0], jax.vmap(trainer.init)(seed_keys(CFG)))
+    raw = jnp.zeros((1, 2))
+    new_goal = jnp.full((1, 2), 0.1)
+    for at_limit, bootstraps, want in [(1.0, True, 0.0), (1.0, False, 1.0),
+                                       (0.0, False, 0.0)]:
+        # The window's last step: after c steps, or cut there by the episode's end.
+        w = s.window.replace(count=jnp.full((1,), C - 1, jnp.int32))
+        info = {**s.env.info, "final_obs": s.env.obs, "truncation": jnp.full((1,), at_limit)}
+        nxt = s.env.replace(done=jnp.full((1,), at_limit), info=info)
+        h = dataclasses.replace(CFG.hiro, high_bootstraps_truncation=bootstraps)
+        _, high_buffer, _, _, m = hiro._record(h, s.replace(window=w), raw,
+                                               jnp.zeros((1,)), nxt, new_goal)
+        assert int(high_buffer.size) == 1 and float(m["hiro/windows"]) == 1.0
+        assert float(high_buffer.data.terminal[0]) == want, (at_limit, bootstraps)
+
+
 def test_low_transitions_by_hand(run):
     _, _, state, metrics = run
     log = _log(state)

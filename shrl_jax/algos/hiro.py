@@ -100,6 +100,11 @@ class HIROConfig:
     Circle). False zeroes them there: its critic then cannot grow a slope in a
     coordinate the return does not depend on, which bootstrapping at the truncation of
     the farthest episodes would extrapolate (docs/results.md, "HIRO's defaults")."""
+    high_bootstraps_truncation: bool = True
+    """Whether a window that an episode's time limit cuts bootstraps from the state after
+    it (the right target for a time limit, and HIRO's). False treats it as terminal: a
+    diagnostic of how much the critic's value at the truncation states feeds its
+    overestimation."""
     low: TD3Config = dataclasses.field(default_factory=lambda: _level_defaults(128))
     """Low-level TD3 (acts in the env; random actions for its warmup_steps)."""
     high: TD3Config = dataclasses.field(default_factory=lambda: _level_defaults(100))
@@ -522,8 +527,9 @@ def _record(h: HIROConfig, s: HIROState, raw, correction, nxt, new_goal):
         h, s.low_buffer, obs, goal, raw, true_next, terminal
     )
     step_r = nxt.reward - h.eta * correction
+    high_terminal = terminal if h.high_bootstraps_truncation else nxt.done
     high_buffer, window, ended = _advance_windows(
-        h, s.high_buffer, s.window, obs, raw, step_r, nxt, true_next, terminal, new_goal
+        h, s.high_buffer, s.window, obs, raw, step_r, nxt, true_next, high_terminal, new_goal
     )
     goal_next = jnp.where(ended[:, None], new_goal, next_goal)
     metrics = _goal_metrics(h, obs, goal, true_next, new_goal, ended, r_low, step_r)
