@@ -204,7 +204,7 @@ def _penalty_reference(a, c, g, h, rho):
 @pytest.mark.parametrize("shape", [(2, 2), (3, 2), (4, 4)])
 def test_random_infeasible_fallback(proj, shape):
     k, a_dim = shape
-    n = 16
+    n = N_PER_SHAPE  # the batch random_cases compiled proj for: no program of its own
     rng = np.random.default_rng(7 + k)
     a, c, g, h = (v.astype(np.float64) for v in _random_feasible(rng, n, k, a_dim))
     # rows 0 and 1 face opposite ways with a negative gap: no x satisfies both
@@ -458,6 +458,12 @@ def box_proj():
     return jax.jit(jax.vmap(project_into_box))
 
 
+@pytest.fixture(scope="module")
+def box1():
+    """jit(project_into_box) for single instances (eager it runs op by op: seconds)."""
+    return jax.jit(project_into_box)
+
+
 @pytest.mark.parametrize("k", [1, 2])
 def test_box_projection_matches_bounded_qp(box_proj, k):
     """Where the box holds a safe action: the exact projection of clip(a) within it."""
@@ -486,42 +492,42 @@ def test_box_projection_matches_bounded_qp(box_proj, k):
     assert 10 < moved < n  # both safe and corrected instances were drawn
 
 
-def test_box_projection_where_no_action_in_the_box_is_safe():
+def test_box_projection_where_no_action_in_the_box_is_safe(box1):
     # A wall the action barely moves (|g| ~ 0.002, as at the ball's walls), with a
     # small tangential component: no action in the box undoes the predicted 0.05.
     g = np.array([[0.0002, 0.002]], F32)
     c, h = np.array([0.05], F32), np.zeros(1, F32)
     a = np.array([1.0, 0.5], F32)
-    info = jax.jit(project_into_box)(a, c, g, h)
+    info = box1(a, c, g, h)
     assert not bool(info.in_box_feasible) and bool(info.feasible)
     # Along the unbounded correction's direction -(0.1, 1)/|.| until x1 hits -1:
     # t |d| = 1.5 / 0.995 ... so x0 = 1 - 0.15.
     np.testing.assert_allclose(info.safe_action, [0.85, -1.0], atol=1e-5)
     np.testing.assert_allclose(info.correction, np.hypot(0.15, 1.5), atol=1e-5)
     # The paper's projection then clip reverses the thrust along x.
-    x, _ = project(a, c, g, h)
+    x, _ = jax.jit(project)(a, c, g, h)
     assert float(np.clip(x, -1, 1)[0]) == -1.0
     assert float(info.max_violation) > 0
     # A minor coordinate already at its bound (saturated policies) does not stop the
     # correction: x0 stays at 1, x1 still goes to full braking.
     for a0 in (1.0, 0.99):
-        info = jax.jit(project_into_box)(np.array([a0, 1.0], F32), c, -g * [1, -1], h)
+        info = box1(np.array([a0, 1.0], F32), c, -g * [1, -1], h)
         np.testing.assert_allclose(info.safe_action, [1.0, -1.0], atol=1e-6)
 
 
-def test_box_projection_safe_and_clipped_and_non_finite():
+def test_box_projection_safe_and_clipped_and_non_finite(box1):
     g = np.array([[1.0, 0.0]], F32)
     h = np.zeros(1, F32)
     a = np.array([0.3, -0.2], F32)
-    info = project_into_box(a, np.array([-1.0], F32), g, h)
+    info = box1(a, np.array([-1.0], F32), g, h)
     np.testing.assert_array_equal(info.safe_action, a)
     assert float(info.correction) == 0.0
     # A safe action outside the box is clipped, and that is no correction.
-    info = project_into_box(np.array([-3.0, 2.0], F32), np.array([0.0], F32), g, h)
+    info = box1(np.array([-3.0, 2.0], F32), np.array([0.0], F32), g, h)
     np.testing.assert_array_equal(info.safe_action, [-1.0, 1.0])
     assert float(info.correction) == 0.0
-    bad = project_into_box(a, np.array([np.nan], F32), g, h)
+    bad = box1(a, np.array([np.nan], F32), g, h)
     np.testing.assert_array_equal(bad.safe_action, a)
     assert not bool(bad.feasible) and not bool(bad.in_box_feasible)
     with pytest.raises(ValueError, match="K \\+ 2A"):
-        project_into_box(np.zeros(4, F32), np.zeros(1, F32), np.zeros((1, 4), F32), h)
+        box1(np.zeros(4, F32), np.zeros(1, F32), np.zeros((1, 4), F32), h)
