@@ -42,6 +42,20 @@ class FixedModel:
 FIXED = Shield(model=FixedModel(), params=None, threshold=H, action_size=2)
 CLIPPED = FIXED._replace(bounds="clip")  # the paper's projection, then the env's clip
 
+# Compiled once per module (eager, the projection runs op by op: seconds a call).
+fixed_apply = jax.jit(FIXED.apply)
+clipped_apply = jax.jit(CLIPPED.apply)
+project = jax.jit(safety_layer.project)
+project_into_box = jax.jit(safety_layer.project_into_box)
+
+
+def apply_each(apply, obs, c, a):
+    """A jitted shield's apply on one row at a time (batch [1]), stacked: the tests'
+    actions go through the one program compiled for a batch of one, whatever their
+    count."""
+    rows = [apply(obs[i : i + 1], c[i : i + 1], a[i : i + 1]) for i in range(len(a))]
+    return jax.tree.map(lambda *x: np.concatenate(x), *rows)
+
 
 def test_names():
     assert {"td3", "safe_td3"} <= set(ALGOS)
@@ -54,11 +68,11 @@ def test_clip_bounds_match_projection_then_clip():
     obs = jnp.asarray(rng.normal(size=(3, 5, 4)), jnp.float32)
     c = jnp.asarray(rng.uniform(-0.5, 0.5, size=(3, 5, 2)), jnp.float32)
     a = jnp.asarray(rng.uniform(-1, 1, size=(3, 5, 2)), jnp.float32)
-    executed, correction, m = jax.jit(CLIPPED.apply)(obs, c, a)
+    executed, correction, m = clipped_apply(obs, c, a)
     assert executed.shape == a.shape and correction.shape == (3, 5)
     for i in range(3):
         for j in range(5):
-            x, _ = safety_layer.project(a[i, j], c[i, j], jnp.asarray(G), H)
+            x, _ = project(a[i, j], c[i, j], jnp.asarray(G), H)
             want = np.clip(np.asarray(x), -1, 1)
             np.testing.assert_allclose(executed[i, j], want, atol=1e-6)
             np.testing.assert_allclose(
@@ -80,11 +94,11 @@ def test_box_bounds_match_the_box_projection():
     obs = jnp.zeros((4, 6, 4))
     c = jnp.asarray(rng.uniform(-0.5, 1.5, size=(4, 6, 2)), jnp.float32)
     a = jnp.asarray(rng.uniform(-1.3, 1.3, size=(4, 6, 2)), jnp.float32)
-    executed, correction, m = jax.jit(FIXED.apply)(obs, c, a)
+    executed, correction, m = fixed_apply(obs, c, a)
     assert np.all(np.abs(np.asarray(executed)) <= 1.0)
     for i in range(4):
         for j in range(6):
-            info = safety_layer.project_into_box(a[i, j], c[i, j], jnp.asarray(G), H)
+            info = project_into_box(a[i, j], c[i, j], jnp.asarray(G), H)
             np.testing.assert_allclose(executed[i, j], info.safe_action, atol=1e-6)
             np.testing.assert_allclose(correction[i, j], info.correction, atol=1e-6)
             assert float(m["safety/box_infeasible"][i, j]) == float(
@@ -100,7 +114,7 @@ def test_safe_action_unchanged_and_disabled_passes_through():
     obs = jnp.zeros((2, 4))
     c = jnp.asarray([[-1.0, -1.0], [-0.5, -0.9]])
     a = jnp.asarray([[0.3, 0.1], [-0.2, 0.4]])
-    executed, correction, m = FIXED.apply(obs, c, a)
+    executed, correction, m = apply_each(fixed_apply, obs, c, a)
     np.testing.assert_array_equal(executed, a)
     np.testing.assert_array_equal(correction, 0.0)
     off = Shield.disabled(2)
@@ -122,10 +136,10 @@ def test_box_finds_the_safe_action_that_clipping_misses():
     # lands at x0 = -1.04, x1 = -0.52, outside the box; clipping breaks row 0. In the
     # box the nearest safe action is x0 = -1, x1 = -0.6.
     obs, c, a = jnp.zeros((1, 4)), jnp.asarray([[1.5, -3.0]]), jnp.zeros((1, 2))
-    executed, _, m = CLIPPED.apply(obs, c, a)
+    executed, _, m = clipped_apply(obs, c, a)
     assert float(executed[0, 0]) == -1.0
     assert float(m["safety/box_infeasible"][0]) == 1.0
-    executed, correction, m = FIXED.apply(obs, c, a)
+    executed, correction, m = fixed_apply(obs, c, a)
     np.testing.assert_allclose(executed[0], [-1.0, -0.6], atol=1e-6)
     np.testing.assert_allclose(correction[0], np.hypot(1.0, 0.6), atol=1e-6)
     assert float(m["safety/box_infeasible"][0]) == 0.0
@@ -165,8 +179,11 @@ def test_safe_td3_executes_the_projection_and_stores_the_proposed_action():
     assert np.mean(np.any(pred > H + 1e-5, axis=-1)) > 0.2
     # What the env executed is the shield's projection of exactly those proposals:
     # the step's correction ||a - a*|| (mean over envs) recomputed from the buffer.
-    obs = np.asarray(states.buffer.data.obs)
-    executed, corr, _ = jax.jit(FIXED.apply)(obs, np.zeros(stored.shape), stored)
+    flat = lambda x: x.reshape(-1, x.shape[-1])  # a row per proposal
+    obs, proposals = flat(np.asarray(states.buffer.data.obs)), flat(stored)
+    zeros = np.zeros(proposals.shape)  # c = 0: each bandit step starts an episode
+    executed, corr, _ = apply_each(fixed_apply, obs, zeros, proposals)
+    executed, corr = executed.reshape(stored.shape), corr.reshape(stored.shape[:-1])
     assert np.all(np.einsum("ka,sna->snk", G, np.asarray(executed)) <= H + 1e-5)
     per_step = np.asarray(corr).reshape(cfg.seeds, cfg.iterations, cfg.num_envs)
     np.testing.assert_allclose(
