@@ -49,12 +49,15 @@ CONSTANT = RunConfig(
         updates_per_step=2,
     ),
 )
+# Chunks of 10 steps do not divide its 24: its step carries the guard for steps past the
+# end (loop.make_loop), which test_chunks_past_the_end_are_no_ops checks with the same
+# compiled chunk and step as test_scan_equals_python_loop (the `tiny` fixture).
 TINY = RunConfig(
     env="probe_constant",
     seeds=2,
     steps=48,
     num_envs=2,
-    chunk_steps=24,
+    chunk_steps=20,
     td3=TD3Config(hidden=(8,), batch_size=8, warmup_steps=8),
 )
 
@@ -86,15 +89,16 @@ def test_bandit_critic_learns_the_reward_and_actor_the_optimum(bandit):
     obs = jax.random.uniform(jax.random.key(7), (64, 3), minval=-1, maxval=1)
     actions = jax.random.uniform(jax.random.key(8), (64, 2), minval=-0.8, maxval=0.8)
     true_q = -jnp.sum((actions - jnp.asarray(BANDIT_TARGET)) ** 2, axis=-1)
+    q_values, policy = jax.jit(trainer.algo.q_values), jax.jit(trainer.algo.policy)
     for i in range(BANDIT.seeds):
         agent = _seed(state.agent, i)
-        q1, q2 = trainer.algo.q_values(agent.critic, obs, actions)
+        q1, q2 = q_values(agent.critic, obs, actions)
         for q in (q1, q2):
             # True values span [-2.7, 0]; far-off actions are rarer in the replay data.
             # (0.050 where the CPU's float rounding takes training another way)
             assert float(jnp.mean(jnp.abs(q - true_q))) < 0.06
             assert float(jnp.max(jnp.abs(q - true_q))) < 0.25
-        pi = trainer.algo.policy(agent.actor, obs)
+        pi = policy(agent.actor, obs)
         err = np.abs(np.asarray(pi) - np.asarray(BANDIT_TARGET))
         assert err.mean() < 0.1 and err.max() < 0.25  # a random policy is ~0.5 off
     # Every stored transition of the bandit is terminal (its env says done).
@@ -111,7 +115,7 @@ def test_truncation_is_bootstrapped(constant):
     assert float(state.buffer.data.terminal.max()) == 0.0
     obs = jax.random.uniform(jax.random.key(1), (128, 3), minval=-1, maxval=1)
     actions = jax.random.uniform(jax.random.key(2), (128, 2), minval=-1, maxval=1)
-    q1, q2 = trainer.algo.q_values(_seed(state.agent, 0).critic, obs, actions)
+    q1, q2 = jax.jit(trainer.algo.q_values)(_seed(state.agent, 0).critic, obs, actions)
     for q in (q1, q2):
         # The mean separates the right answer (2) from the time-limit-as-terminal bug (~1.5);
         # the spread bounds how far the critic strays at uniformly drawn points, some of which
@@ -215,16 +219,16 @@ def test_warmup_actions_are_uniform_then_learning_starts(bandit):
 
 @pytest.fixture(scope="module")
 def tiny():
+    """TINY's trainer and its jitted init, chunk and step (each compiled once)."""
     trainer = make_train(TINY, make_env(TINY))
     init = jax.jit(jax.vmap(trainer.init))
-    return trainer, init
+    return trainer, init, jax.jit(trainer.chunk), jax.jit(trainer.step)
 
 
 def test_scan_equals_python_loop(tiny):
-    trainer, init = tiny
+    trainer, init, chunk, step = tiny
     state0 = init(seed_keys(TINY))
-    scanned, m_scan = jax.jit(trainer.chunk)(state0, jnp.int32(0))
-    step = jax.jit(trainer.step)
+    scanned, m_scan = chunk(state0, jnp.int32(0))
     state, rows = init(seed_keys(TINY)), []
     for t in range(TINY.chunk_iterations):
         state, m = step(state, jnp.int32(t))
@@ -245,15 +249,14 @@ def _data(x):
     return jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x
 
 
-def test_chunks_past_the_end_are_no_ops():
+def test_chunks_past_the_end_are_no_ops(tiny):
     """Where the chunks do not divide the run (24 steps in chunks of 10), the last chunk's
     steps past the end change nothing and report no episodes: it ends where stepping to
     the end ends, and a chunk wholly past the end is a no-op."""
-    cfg = dataclasses.replace(TINY, chunk_steps=20)
+    _, init, chunk, step = tiny
+    cfg = TINY
     assert cfg.iterations % cfg.chunk_iterations
-    trainer = make_train(cfg, make_env(cfg))
-    state = jax.jit(jax.vmap(trainer.init))(seed_keys(cfg))
-    chunk, step = jax.jit(trainer.chunk), jax.jit(trainer.step)
+    state = init(seed_keys(cfg))
     last = cfg.iterations - cfg.iterations % cfg.chunk_iterations
     for t0 in range(0, last, cfg.chunk_iterations):
         state, _ = chunk(state, jnp.int32(t0))
@@ -275,7 +278,7 @@ def test_chunks_past_the_end_are_no_ops():
 
 def test_no_key_reuse(tiny):
     """The trainer (acting, env restarts, replay sampling, updates) never reuses a key."""
-    trainer, _ = tiny
+    trainer = tiny[0]
 
     def reuses(key):
         return jax.random.normal(key) + jax.random.normal(key)
@@ -289,14 +292,15 @@ def test_no_key_reuse(tiny):
 
 
 def test_replay_buffer_wraps_and_samples_filled_slots():
+    add, sample = jax.jit(replay.add), jax.jit(replay.sample, static_argnums=2)
     example = {"x": jnp.zeros(())}
     buf = replay.init(example, capacity=5)
     for i in range(3):
-        buf = replay.add(buf, {"x": jnp.arange(3.0) + 3 * i + 1})
+        buf = add(buf, {"x": np.arange(3.0) + 3 * i + 1})
     assert int(buf.size) == 5 and int(buf.pos) == 9 % 5
     np.testing.assert_array_equal(buf.data["x"], [6, 7, 8, 9, 5])
-    one = replay.add(replay.init(example, 5), {"x": jnp.array([1.0, 2.0])})
-    sample = replay.sample(one, jax.random.key(0), 1000)
+    one = add(replay.init(example, 5), {"x": np.array([1.0, 2.0])})
+    sample = sample(one, jax.random.key(0), 1000)
     assert set(np.asarray(sample["x"]).tolist()) == {1.0, 2.0}
 
 
