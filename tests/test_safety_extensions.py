@@ -110,7 +110,7 @@ def test_the_one_step_model_is_right_about_the_next_step(one_step):
     """On this probe c' = c + (v + accel a dt) dt exactly: g = accel dt^2 on a_0."""
     model, params, _ = one_step
     obs = jnp.stack([jnp.linspace(-0.9, 0.9, 7), jnp.linspace(-0.8, 0.8, 7)], axis=-1)
-    g, b = model.apply(params, obs)
+    g, b = jax.jit(model.apply)(params, obs)
     dt = PROBE.dt
     np.testing.assert_allclose(g[:, 0, 0], PROBE.accel * dt**2, rtol=0.25)
     np.testing.assert_allclose(g[:, :, 1], 0.0, atol=3e-3)
@@ -139,16 +139,17 @@ def test_ensemble_members_differ_and_their_mean_is_the_model(ensemble):
     model, params, _ = ensemble
     assert all(leaf.shape[0] == 5 for leaf in jax.tree.leaves(params))
     obs = jnp.asarray([[0.2, 0.3], [0.95, 0.5]])
-    g_m, b_m = model.apply_members(params, obs)
+    g_m, b_m = jax.jit(model.apply_members)(params, obs)
     assert g_m.shape == (5, 2, 2, 2)
-    g, b = model.apply(params, obs)
+    g, b = jax.jit(model.apply)(params, obs)
     np.testing.assert_allclose(g, g_m.mean(axis=0), rtol=1e-6)
     np.testing.assert_allclose(b, b_m.mean(axis=0), rtol=1e-6, atol=1e-8)
     assert float(jnp.std(b_m, axis=0).min()) > 0.0
     a = jnp.asarray([[0.5, -1.0], [1.0, 0.2]])
     by_hand = np.std(np.asarray(b_m) + np.einsum("mnka,na->mnk", g_m, a), axis=0)
-    np.testing.assert_allclose(model.spread(params, obs, a), by_hand, rtol=1e-4)
-    g1, b1, sigma = model.apply_with_spread(params, obs, a)
+    spread = jax.jit(model.spread)(params, obs, a)
+    np.testing.assert_allclose(spread, by_hand, rtol=1e-4)
+    g1, b1, sigma = jax.jit(model.apply_with_spread)(params, obs, a)
     np.testing.assert_allclose(b1, b, rtol=1e-6, atol=1e-8)
     np.testing.assert_allclose(sigma, by_hand, rtol=1e-4)
     np.testing.assert_allclose(g1, g, rtol=1e-6)
@@ -157,8 +158,9 @@ def test_ensemble_members_differ_and_their_mean_is_the_model(ensemble):
 def test_the_spread_grows_where_the_members_had_no_data(ensemble):
     model, params, _ = ensemble
     a = jnp.asarray([1.0, 0.0])
-    inside = model.spread(params, jnp.asarray([0.0, 0.5]), a)
-    at_wall = model.spread(params, jnp.asarray([0.97, 0.5]), a)
+    spread = jax.jit(model.spread)
+    inside = spread(params, jnp.asarray([0.0, 0.5]), a)
+    at_wall = spread(params, jnp.asarray([0.97, 0.5]), a)
     assert float(at_wall[0]) > 2 * float(inside[0]), (inside, at_wall)
 
 
