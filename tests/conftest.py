@@ -20,3 +20,16 @@ os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".
 from experiments import runtime  # noqa: E402
 
 runtime.setup()  # the cache and one device per core, as every command does where it starts
+
+
+HEAVY_FIRST = ("test_run_cli.py", "test_envs.py", "test_sweep.py", "test_hiro.py",
+               "test_trpo.py", "test_safety_extensions.py", "test_constrained.py",
+               "test_evaluate.py", "test_shield.py", "test_safety_layer.py")
+"""The files that take longest (seconds of compiling and subprocesses), scheduled first:
+`make test` hands whole files to its two workers in collection order, and a long file
+started last leaves the other worker idle while it runs."""
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable within a file

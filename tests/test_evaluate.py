@@ -54,9 +54,16 @@ def test_evaluation_reproduces_the_late_returns_and_links_from_the_summary(train
     assert summary["latest_evaluation"]["return"] == pytest.approx(ret.mean(), abs=1e-3)
 
 
-def test_evaluate_errors_are_one_line(trained, tmp_path):
+def test_evaluate_errors_are_one_line(trained, tmp_path, capsys):
+    """Bad input is a one-line error and exit 1: the first case through the command line
+    (a process of its own), the rest through `main` in this process (each process start
+    costs ~7 s of imports)."""
+    r = _cli("experiments.evaluate")
+    assert r.returncode == 1 and "out= is required" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, r.stderr
+    from experiments import evaluate
+
     for args, words in (
-        ([], "out= is required"),
         ([f"out={tmp_path}"], "not a run directory"),
         ([f"out={trained}", "seed=7"], "seed 7 was not trained"),
         ([f"out={trained}", "episodes=0"], "episodes must be at least 1"),
@@ -66,10 +73,15 @@ def test_evaluate_errors_are_one_line(trained, tmp_path):
          "needs a benchmark task, got env 'probe_bandit'"),
         ([f"out={trained}", "reference=true", "video=true"], "cannot be combined"),
     ):
-        r = _cli("experiments.evaluate", *args)
-        assert r.returncode == 1, (args, r.stderr)
-        assert words in r.stderr and "Traceback" not in r.stderr, r.stderr
-        assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+        try:
+            code = evaluate.main(args)
+            err = capsys.readouterr().err
+        except SystemExit as e:  # what the interpreter prints for it: the message, exit 1
+            assert isinstance(e.code, str), (args, e.code)
+            code, err = 1, e.code + "\n" + capsys.readouterr().err
+        assert code == 1, (args, err)
+        assert words in err and "Traceback" not in err, err
+        assert len(err.strip().splitlines()) == 1, err
 
 
 @pytest.fixture(scope="module")
