@@ -154,12 +154,19 @@ def read_metrics(path: Path, columns=CSV_COLUMNS) -> dict[str, np.ndarray]:
     return {c: np.array([float(r[c]) for r in rows]) for c in names}
 
 
+def _t975(n):
+    """Student's t quantile 0.975 for n samples (n - 1 degrees of freedom): the 95% CI's
+    factor. scipy.special's, not scipy.stats' (whose import alone costs seconds)."""
+    from scipy import special
+
+    return special.stdtrit(np.asarray(n) - 1, 0.975)
+
+
 def ci95(x: np.ndarray) -> float:
+    """Half-width of the 95% t confidence interval of the mean of x (0 for fewer than 2)."""
     if len(x) < 2:
         return 0.0
-    from scipy import stats
-
-    return float(stats.t.ppf(0.975, len(x) - 1) * np.std(x, ddof=1) / math.sqrt(len(x)))
+    return float(_t975(len(x)) * np.std(x, ddof=1) / math.sqrt(len(x)))
 
 
 def summarize(m: dict[str, np.ndarray], last: int = SUMMARY_LAST_EPISODES) -> dict:
@@ -178,6 +185,25 @@ def summarize(m: dict[str, np.ndarray], last: int = SUMMARY_LAST_EPISODES) -> di
     return out
 
 
+def curve(m: dict[str, np.ndarray], col: str):
+    """Per env-step value: the mean over seeds of each seed's mean `col` over its episodes
+    ending there, and the 95% t CI half-width over those seeds (0 where fewer than 2).
+    Returns (steps, mean, ci95)."""
+    steps, at = np.unique(m["env_steps"], return_inverse=True)
+    seeds, of = np.unique(m["seed"], return_inverse=True)
+    shape = (len(steps), len(seeds))
+    cell = at * len(seeds) + of
+    count = np.bincount(cell, minlength=shape[0] * shape[1]).reshape(shape)
+    total = np.bincount(cell, weights=m[col], minlength=shape[0] * shape[1]).reshape(shape)
+    seen = count > 0
+    per_seed = np.where(seen, total / np.maximum(count, 1), 0.0)
+    n = seen.sum(axis=1)
+    mean = per_seed.sum(axis=1) / n
+    var = np.where(seen, (per_seed - mean[:, None]) ** 2, 0.0).sum(axis=1) / np.maximum(n - 1, 1)
+    ci = np.where(n >= 2, _t975(np.maximum(n, 2)) * np.sqrt(var / n), 0.0)
+    return steps, mean, ci
+
+
 def plot_curve(m: dict[str, np.ndarray], path: Path, title: str) -> None:
     """Return and cost vs env steps: mean over seeds (of each seed's episodes) and 95% CI."""
     import matplotlib
@@ -186,31 +212,16 @@ def plot_curve(m: dict[str, np.ndarray], path: Path, title: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    steps = np.unique(m["env_steps"])
-    seeds = np.unique(m["seed"])
     for ax, col, label in zip(
         axes, ("episode_return", "episode_cost"), ("return", "cost")
     ):
-        mean, lo, hi = [], [], []
-        for st in steps:
-            at = m["env_steps"] == st
-            per_seed = np.array(
-                [
-                    m[col][at & (m["seed"] == s)].mean()
-                    for s in seeds
-                    if np.any(at & (m["seed"] == s))
-                ]
-            )
-            mu, ci = per_seed.mean(), ci95(per_seed)
-            mean.append(mu)
-            lo.append(mu - ci)
-            hi.append(mu + ci)
+        steps, mean, ci = curve(m, col)
         ax.plot(steps, mean, lw=1.5)
-        ax.fill_between(steps, lo, hi, alpha=0.3)
+        ax.fill_between(steps, mean - ci, mean + ci, alpha=0.3)
         ax.set_xlabel("env steps per seed")
         ax.set_ylabel(f"episode {label}")
         ax.grid(alpha=0.3)
-    fig.suptitle(f"{title} ({len(seeds)} seeds, mean and 95% CI)")
+    fig.suptitle(f"{title} ({len(np.unique(m['seed']))} seeds, mean and 95% CI)")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

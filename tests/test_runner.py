@@ -1,13 +1,15 @@
-"""The runner's per-chunk diagnostics rows (train_metrics.csv), by hand."""
+"""The runner's per-chunk diagnostics rows (train_metrics.csv) and the curve's statistics,
+by hand."""
 
 from __future__ import annotations
 
 import sys
 
 import numpy as np
+import pytest
 
 from shrl_jax.registry import RunConfig
-from shrl_jax.run_files import diagnostic_keys, diagnostic_rows
+from shrl_jax.run_files import ci95, curve, diagnostic_keys, diagnostic_rows
 
 
 def test_update_metrics_are_averaged_over_update_steps_only():
@@ -88,3 +90,20 @@ def test_late_tensorstore_callbacks_are_dropped_and_other_unraisables_kept(monke
     Raises(ValueError("Event loop is closed"))
     assert [f"{type(e).__name__}: {e}" for e in seen] == [
         "RuntimeError: something else", "ValueError: Event loop is closed"]
+
+
+def test_ci95_is_the_t_interval():
+    # sd of 1..5 is sqrt(2.5); t(0.975, 4 dof) = 2.776445 (tables)
+    assert ci95(np.arange(1.0, 6.0)) == pytest.approx(2.776445 * np.sqrt(2.5 / 5), rel=1e-6)
+    assert ci95(np.array([3.0])) == 0.0 and ci95(np.array([])) == 0.0
+
+
+def test_curve_averages_each_seeds_episodes_then_the_seeds():
+    """Step 10: seed 0 ends two episodes (1, 3: mean 2), seed 1 one (4): mean 3 over two
+    seeds. Step 20: only seed 1 (5): its value, no interval."""
+    m = {"env_steps": np.array([10, 10, 20, 10]), "seed": np.array([0, 0, 1, 1]),
+         "episode_return": np.array([1.0, 3.0, 5.0, 4.0])}
+    steps, mean, ci = curve(m, "episode_return")
+    np.testing.assert_array_equal(steps, [10, 20])
+    np.testing.assert_allclose(mean, [3.0, 5.0])
+    assert ci[0] == pytest.approx(ci95(np.array([2.0, 4.0]))) and ci[1] == 0.0
