@@ -1,8 +1,10 @@
-"""`python -m experiments.run` end to end in subprocesses, on a probe env and a tiny budget.
+"""`python -m experiments.run` end to end, on a probe env and a tiny budget.
 
-One uninterrupted reference run (module fixture) is compared with a run killed by SIGKILL
-and resumed, and with the same run sharded over 2 simulated CPU devices. Bad input is
-checked in-process (fast) and once in a subprocess (no traceback, exit status 1).
+One uninterrupted reference run (a subprocess, module fixture) is compared with a run
+killed by SIGKILL and resumed, and with the same run sharded over 2 simulated CPU devices.
+What only a process shows (a kill, a signal, the device count, an error's one line and
+exit status) runs in subprocesses; resumes, and errors whose text is the SystemExit that
+`main` raises, run in this process (each interpreter start costs seconds of imports).
 """
 
 from __future__ import annotations
@@ -58,6 +60,14 @@ def _run(args, devices: int = 1) -> subprocess.CompletedProcess:
         text=True,
         timeout=TIMEOUT,
     )
+
+
+def _main(argv, capsys) -> str:
+    """`experiments.run` in this process (no interpreter start and imports): what a
+    subprocess would print on stdout, after asserting that it succeeded."""
+    capsys.readouterr()
+    assert run_cli.main(argv) == 0
+    return capsys.readouterr().out
 
 
 def _rows(out: Path) -> list[dict]:
@@ -220,8 +230,9 @@ def test_refuses_to_overwrite(reference, capsys):
     assert "already complete" in capsys.readouterr().out
 
 
-def _kill_and_resume(args, out: Path, ref_out: Path, kill_after: int) -> None:
-    """Runs `args`, SIGKILLs it after `kill_after` chunks, resumes, compares with ref_out."""
+def _kill_and_resume(args, out: Path, ref_out: Path, kill_after: int, capsys) -> None:
+    """Runs `args`, SIGKILLs it after `kill_after` chunks, resumes (in this process),
+    compares with ref_out."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "experiments.run", *args, f"out={out}"],
         env=_env(),
@@ -240,9 +251,7 @@ def _kill_and_resume(args, out: Path, ref_out: Path, kill_after: int) -> None:
         proc.wait(timeout=TIMEOUT)
     assert progress == kill_after, "the run ended before it could be killed"
     assert not (out / "summary.json").exists()  # not marked complete
-    resumed = _run([f"out={out}", "resume=true"])
-    assert resumed.returncode == 0, resumed.stderr[-3000:]
-    assert "resumed from checkpoint" in resumed.stdout
+    assert "resumed from checkpoint" in _main([f"out={out}", "resume=true"], capsys)
     assert _without_wall_time(_rows(out)) == _without_wall_time(_rows(ref_out))
     a = json.loads((out / "summary.json").read_text())
     b = json.loads((ref_out / "summary.json").read_text())
@@ -254,12 +263,12 @@ def _kill_and_resume(args, out: Path, ref_out: Path, kill_after: int) -> None:
         assert _scalars(out, seed, "episode/return") == _scalars(ref_out, seed, "episode/return")
 
 
-def test_kill_and_resume_matches_uninterrupted(reference, tmp_path):
-    _kill_and_resume(ARGS, tmp_path / "killed", reference[0], kill_after=3)
+def test_kill_and_resume_matches_uninterrupted(reference, tmp_path, capsys):
+    _kill_and_resume(ARGS, tmp_path / "killed", reference[0], kill_after=3, capsys=capsys)
 
 
 @pytest.mark.slow
-def test_kill_and_resume_on_a_real_task(tmp_path):
+def test_kill_and_resume_on_a_real_task(tmp_path, capsys):
     """The same on ball_run: MJX state (zero-size leaves included) through orbax."""
     args = [
         "env=ball_run",
@@ -275,7 +284,7 @@ def test_kill_and_resume_on_a_real_task(tmp_path):
     proc = _run([*args, f"out={ref}"])
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert len(_rows(ref)) == 2 * (900 // 250)  # original preset: 250-step episodes
-    _kill_and_resume(args, tmp_path / "killed", ref, kill_after=1)
+    _kill_and_resume(args, tmp_path / "killed", ref, kill_after=1, capsys=capsys)
 
 
 def test_seeds_sharded_over_two_devices(reference, tmp_path):
@@ -454,7 +463,7 @@ def _wait_for_chunks(proc: subprocess.Popen, n: int) -> list[str]:
 
 
 def test_one_writer_and_sigterm_checkpoints_for_a_resume_to_the_same_metrics(
-        reference, tmp_path):
+        reference, tmp_path, capsys):
     """A second process on a running run's directory gets a one-line error naming the
     holder; SIGTERM to its supervisor (experiments.launch passes it on) makes the run
     save the chunk it is in, though checkpoint_s would not have saved it, and exit 79;
@@ -477,9 +486,8 @@ def test_one_writer_and_sigterm_checkpoints_for_a_resume_to_the_same_metrics(
     assert not (out / "summary.json").exists()
     saved = [int(p.name) for p in (out / "checkpoints").iterdir() if p.name.isdigit()]
     assert saved and max(saved) < 12  # stopped early, and saved where it stopped
-    resumed = _run([f"out={out}", "resume=true"])
-    assert resumed.returncode == 0, resumed.stderr[-3000:]
-    assert f"resumed from checkpoint {max(saved)} (chunk {max(saved)} of 12)" in resumed.stdout
+    resumed = _main([f"out={out}", "resume=true"], capsys)
+    assert f"resumed from checkpoint {max(saved)} (chunk {max(saved)} of 12)" in resumed
     assert _without_wall_time(_rows(out)) == _without_wall_time(_rows(reference[0]))
 
 
@@ -560,7 +568,7 @@ def small_disk(tmp_path):
     subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
-def test_a_full_disk_is_one_line_and_leaves_the_run_resumable(reference, small_disk):
+def test_a_full_disk_is_one_line_and_leaves_the_run_resumable(reference, small_disk, capsys):
     out = small_disk / "run"
     proc = _run([*ARGS, f"out={out}"])
     assert proc.returncode == 1, proc.stdout[-2000:]
@@ -569,21 +577,21 @@ def test_a_full_disk_is_one_line_and_leaves_the_run_resumable(reference, small_d
     assert err[-1].startswith("error: No space left on device"), err[-5:]
     assert f"{out} is resumable" in err[-1] and len(err) == 1, err
     assert not (out / "summary.json").exists()
-    # the resume on the still-full disk is one line too, then room makes it complete
-    again = _run([f"out={out}", "resume=true"])
-    assert again.returncode == 1 and "Traceback" not in again.stdout + again.stderr
+    # the resume on the still-full disk is the same one-line error (in this process:
+    # main's SystemExit is what the command prints), then room makes it complete
+    with pytest.raises(SystemExit, match="^error: No space left on device") as info:
+        run_cli.main([f"out={out}", "resume=true"])
+    assert "\n" not in str(info.value) and f"{out} is resumable" in str(info.value)
     subprocess.run(["mount", "-o", "remount,size=8m", str(small_disk)], check=True)
-    done = _run([f"out={out}", "resume=true"])
-    assert done.returncode == 0, done.stderr[-2000:]
+    _main([f"out={out}", "resume=true"], capsys)
     assert _without_wall_time(_rows(out)) == _without_wall_time(_rows(reference[0]))
 
 
 def test_a_read_only_folder_is_one_line(small_disk):
     subprocess.run(["mount", "-o", "remount,ro", str(small_disk)], check=True)
-    proc = _run([*ARGS, f"out={small_disk / 'run'}"])
-    assert proc.returncode == 1
-    err = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert err == [f"error: Read-only file system ({small_disk / 'run'})"], err
+    with pytest.raises(SystemExit) as info:  # in this process: what the command prints
+        run_cli.main([*ARGS, f"out={small_disk / 'run'}"])
+    assert str(info.value) == f"error: Read-only file system ({small_disk / 'run'})"
 
 
 def test_the_papers_layer_is_one_key_and_the_users_keys_win():
