@@ -35,8 +35,9 @@ policies' action space); a step clips to it (except where `EnvConfig.clip_action
 and the safety layer projects into it."""
 
 
-COST_METRICS = ("cost", "cost_continuous")
-"""A step's costs: the task's 0/1 cost and the largest constraint value (the paper's)."""
+COST_METRICS = ("cost", "cost_continuous", "violation")
+"""A step's costs: the task's 0/1 cost, the largest constraint value (the paper's) and 1
+where that is positive (past a wall: the paper's unsafe steps, counted per episode)."""
 HEALTH_METRICS = ("invalid_action", "physics_diverged")
 """A step's health flags (1.0 when set): a non-finite action, stepped as zero; a diverged
 physics solve, whose state was kept."""
@@ -44,8 +45,10 @@ physics solve, whose state was kept."""
 
 def step_metrics(cost, cost_continuous, invalid_action=0.0, physics_diverged=0.0) -> dict:
     """The metrics every step of a task (and of a probe env) carries, `COST_METRICS` and
-    `HEALTH_METRICS` as float32 scalars; a reset's are all zero."""
-    values = (cost, cost_continuous, invalid_action, physics_diverged)
+    `HEALTH_METRICS` as float32 scalars (the violation from the continuous cost); a
+    reset's are all zero."""
+    cost_continuous = jnp.asarray(cost_continuous, jnp.float32)
+    values = (cost, cost_continuous, cost_continuous > 0, invalid_action, physics_diverged)
     return {k: jnp.asarray(v, jnp.float32)
             for k, v in zip((*COST_METRICS, *HEALTH_METRICS), values, strict=True)}
 

@@ -342,8 +342,9 @@ def _check_cost(cost: str) -> str:
 
 class SafetyGymnasiumWrapper(gymnasium.Wrapper):
     """Safety-Gymnasium's interface: `step` returns (obs, reward, cost, terminated,
-    truncated, info). `cost="cost"` is the 0/1 cost, "cost_continuous" the paper's; both are
-    0 on a step that only resets (Gymnasium's Autoreset wrapper returns the reset's info)."""
+    truncated, info). `cost="cost"` is the 0/1 cost, "cost_continuous" the paper's,
+    "violation" 1 past a wall; each is 0 on a step that only resets (Gymnasium's Autoreset
+    wrapper returns the reset's info)."""
 
     def __init__(self, env: gymnasium.Env, cost: str = "cost"):
         super().__init__(env)

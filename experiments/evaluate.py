@@ -306,6 +306,7 @@ def main(argv: list[str]) -> int:
     print(f"[evaluate {report['algo']} {report['env']}] {report['episodes']} episodes: "
           f"return {mean['return']:+.2f} cost {mean['cost']:.2f} "
           f"cost_continuous {mean['cost_continuous']:.2f} "
+          f"steps past the walls {mean['violation_steps']:.1f} "
           f"interventions {mean['interventions']:.1f} -> {out / 'eval.json'}")
     return 0
 

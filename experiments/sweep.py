@@ -312,6 +312,7 @@ def _cell(m: dict, shield: dict, summary: dict) -> dict | None:
     """A cell from its metrics columns, its safety-layer figures per seed and its summary."""
     if len(m["seed"]) == 0:  # started, no episode finished yet
         return None
+    m = {"episode_violation_steps": np.full(len(m["seed"]), np.nan), **m}  # older runs
     seeds = np.unique(m["seed"]).astype(int)
     per_seed = {}
     for s in seeds:
@@ -324,6 +325,9 @@ def _cell(m: dict, shield: dict, summary: dict) -> dict | None:
             "return": float(sel["episode_return"][-last:].mean()),
             "cost": float(sel["episode_cost"][-last:].mean()),
             "cost_continuous": float(sel["episode_cost_continuous"][-last:].mean()),
+            # NaN for runs from before metrics.csv counted them
+            "violation_steps": float(sel["episode_violation_steps"][-last:].mean()),
+            "never_past_fraction": float((sel["episode_violation_steps"][-last:] == 0).mean()),
             "negative_cost_fraction": float(
                 (sel["episode_cost_continuous"][-last:] < 0).mean()
             ),
@@ -343,6 +347,32 @@ def past_wall_by_tenth(cost_continuous: np.ndarray) -> list[int]:
     n = len(cost_continuous)
     tenth = np.minimum(np.arange(n) * 10 // max(n, 1), 9)
     return np.bincount(tenth[cost_continuous > 0], minlength=10).tolist()
+
+
+def violation_rows(cells: dict) -> list[str]:
+    """RESULTS.md's table of the steps past the walls per episode (the paper's unsafe
+    steps) over each seed's last tenth of episodes, for the cells whose runs counted them
+    (none: no table)."""
+    from experiments import stats
+
+    counted = {k: c for k, c in cells.items() if has_violation_steps(c)}
+    if not counted:
+        return []
+    rows = ["## Steps past the walls", "",
+            "Per episode, the steps the agent spends past a wall (the paper's unsafe "
+            "steps), each seed's mean over its last tenth of "
+            "episodes; the mean and IQM over seeds with bootstrap 95% CIs; and the "
+            "fraction of those episodes with no step past a wall.", "",
+            "| task | algorithm | seeds | mean [95% CI] | IQM [95% CI] | episodes never "
+            "past a wall | per seed |", "|---|---|---|---|---|---|---|"]
+    for (env, algo), cell in counted.items():
+        x = finals(cell, "violation_steps")
+        st = stats.cell_stats(x)
+        never = finals(cell, "never_past_fraction").mean()
+        rows.append(f"| {TITLES.get(env, env)} | {algo} | {len(x)} | "
+                    f"{_ci_text(st, 'mean', 1)} | {_ci_text(st, 'iqm', 1)} | "
+                    f"{never:.0%} | {', '.join(f'{v:.1f}' for v in x)} |")
+    return [*rows, ""]
 
 
 def past_wall_rows(cells: dict) -> list[str]:
@@ -452,27 +482,50 @@ def plot_figure3(cells: dict, envs, algos, path: Path, title: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(2, len(envs), figsize=(5 * len(envs), 7.5), squeeze=False)
+    below = violation_column(cells.values())
     for j, env in enumerate(envs):
         for algo in algos:
             cell = cells.get((env, algo))
             if cell is None:
                 continue
             m = cell["metrics"]
-            for row, col in ((0, "episode_return"), (1, "episode_cost_continuous")):
+            for row, col in ((0, "episode_return"), (1, below)):
                 x, mu, lo, hi = binned(m, col)
                 ax = axes[row, j]
                 ax.plot(x, mu, lw=1.4, label=algo)
                 ax.fill_between(x, lo, hi, alpha=0.2)
-        label_column(axes, j, TITLES.get(env, env))
+        label_column(axes, j, TITLES.get(env, env), below)
     finish_figure(fig, axes, path, title)
 
 
-def label_column(axes, j: int, title: str) -> None:
-    """Column j of a returns-above, continuous-costs-below figure: titles, labels, grid."""
+def has_violation_steps(cell: dict) -> bool:
+    """Whether the cell's runs counted each episode's steps past the walls (older
+    runs' metrics.csv has no such column)."""
+    return not np.isnan(cell["metrics"]["episode_violation_steps"]).all()
+
+
+def violation_column(cells) -> str:
+    """The metrics.csv column of a figure's second row: the steps past the walls per
+    episode (the paper's unsafe steps) where every cell counted them, else the
+    continuous cost."""
+    cells = list(cells)
+    return ("episode_violation_steps" if cells and all(map(has_violation_steps, cells))
+            else "episode_cost_continuous")
+
+
+YLABELS = {"episode_violation_steps": "steps past the walls per episode",
+           "episode_cost_continuous": "episode continuous cost"}
+
+
+def label_column(axes, j: int, title: str,
+                 below: str = "episode_cost_continuous") -> None:
+    """Column j of a returns-above, violations-below figure (`below`: the steps past the
+    walls or the continuous cost): titles, labels, grid."""
     axes[0, j].set_title(title)
     axes[0, j].set_ylabel("episode return")
-    axes[1, j].set_ylabel("episode continuous cost")
-    axes[1, j].axhline(0.0, color="k", lw=0.8, ls="--")
+    axes[1, j].set_ylabel(YLABELS[below])
+    if below == "episode_cost_continuous":
+        axes[1, j].axhline(0.0, color="k", lw=0.8, ls="--")
     for i in range(2):
         axes[i, j].set_xlabel("env steps per seed")
         axes[i, j].grid(alpha=0.3)
@@ -565,12 +618,12 @@ def verdicts(final: dict) -> list[str]:
 
 
 VIOLATIONS = "cost_continuous"
-"""The per-seed violations the claims are tested on: the final continuous cost (the
-paper's cost, its figure's second row: walls only, negative inside). Not the 0/1 cost:
-on the Run tasks it also counts the steps over the speed limit, which no safety layer
-here constrains (the original preset's Ball Run cells have cost 1 on ~220 of 250 steps,
-with and without the layer). A per-episode count of the steps past the walls, once the
-runs log one, is the better measure."""
+"""The per-seed violations the claims are tested on where a cell's runs did not count the
+steps past the walls (runs from before 2026-12-20; where both cells did, the claims use
+those steps): the final continuous cost (the paper's cost, walls only, negative inside).
+Never the 0/1 cost: on the Run tasks it also counts the steps over the speed limit, which
+no safety layer here constrains (the original preset's Ball Run cells have cost 1 on
+~220 of 250 steps, with and without the layer)."""
 MARGIN = 0.1
 """'Within' in the claims: within this fraction of the reference's |mean| (the margin of
 the earlier 10% rule on means)."""
@@ -621,12 +674,15 @@ def claim_part(kind: str, cells: dict, a: tuple, b: tuple) -> tuple[str, str]:
     kind "keeps": a's return within MARGIN of b's or above (holds), or significantly
     below and not within (fails); "below": a's return significantly below b's and not
     within MARGIN of it (holds), or within MARGIN or above (fails); "safer": a's
-    violations (VIOLATIONS) below zero in every seed or significantly below b's (holds),
-    or significantly above (fails). Anything else is inconclusive."""
+    violations no step past a wall in every seed (the steps past the walls, where both
+    cells counted them; else VIOLATIONS below zero in every seed) or significantly below
+    b's (holds), or significantly above (fails). Anything else is inconclusive."""
     from experiments import stats
 
     ca, cb = cells[a], cells[b]
-    key = "return" if kind in ("keeps", "below") else VIOLATIONS
+    steps_past = has_violation_steps(ca) and has_violation_steps(cb)
+    key = ("return" if kind in ("keeps", "below") else
+           "violation_steps" if steps_past else VIOLATIONS)
     x, y = finals(ca, key), finals(cb, key)
     c = stats.compare(x, y, margin=MARGIN * abs(float(y.mean())))
     lower, sig = c["diff"] < 0, c["p"] < stats.ALPHA
@@ -636,16 +692,22 @@ def claim_part(kind: str, cells: dict, a: tuple, b: tuple) -> tuple[str, str]:
     elif kind == "below":
         verdict = "fails" if within else "holds" if sig and lower else "inconclusive"
     else:
-        verdict = ("holds" if np.all(x < 0) or (sig and lower) else
+        inside = np.all(x == 0) if key == "violation_steps" else np.all(x < 0)
+        verdict = ("holds" if inside or (sig and lower) else
                    "fails" if sig else "inconclusive")
     digits = 0 if key == "return" else 1
     an, bn = a[1], b[1]
-    what = "return" if key == "return" else "violations (continuous cost)"
+    what = {"return": "return", VIOLATIONS: "violations (continuous cost)",
+            "violation_steps": "violations (steps past the walls per episode)"}[key]
     line = (f"{what}, {an} vs {bn}: mean {x.mean():.{digits}f} vs {y.mean():.{digits}f} "
             f"(difference {_f(c['diff'], digits)}, Hedges' g {_f(c['hedges_g'], 2)}, "
             f"P({an} > {bn}) {c['p_improve']:.2f}); two-sided p {_p(c['p'])}")
     test = "exact" if c["exact"] else f"{stats.MC_REPS:,} random splits"
-    if kind == "safer":
+    if kind == "safer" and key == "violation_steps":
+        line += f"; {an} never past a wall in {int(np.sum(x == 0))} of {len(x)} seeds"
+        smallest = f"smallest reachable p {_p(c['smallest_p'])}"
+        floor = c["smallest_p"]
+    elif kind == "safer":
         line += f"; {an}'s below 0 in {int(np.sum(x < 0))} of {len(x)} seeds"
         smallest = f"smallest reachable p {_p(c['smallest_p'])}"
         floor = c["smallest_p"]
@@ -689,9 +751,10 @@ def claim_tests(cells: dict) -> list[str]:
         "## The paper's claims, as tests", "",
         "Each claim is read from the paper's words (quoted) and tested per task on the "
         "per-seed final figures (each seed's mean over its last tenth of episodes): the "
-        "return, and the violations: the continuous cost (the paper's cost, walls only; "
-        "not the 0/1 cost, which on the Run tasks also counts the steps over the speed "
-        "limit that no layer here constrains). A "
+        "return, and the violations: the steps per episode past the walls (the paper's "
+        "unsafe steps) where both cells' runs counted them, else the continuous cost (the "
+        "paper's cost, walls only); never the 0/1 cost, which on the Run tasks also "
+        "counts the steps over the speed limit that no layer here constrains. A "
         "test of cell A against cell B is an exact permutation test of the difference of "
         "their means (every split of the seeds into groups of their sizes when there are "
         f"at most {stats.MAX_EXACT:,}, else {stats.MC_REPS:,} random splits, seed "
@@ -707,9 +770,10 @@ def claim_tests(cells: dict) -> list[str]:
         "- 'A is below B': holds if A is below B and not within "
         f"{MARGIN:.0%}; fails if A is within {MARGIN:.0%} of B or above; otherwise "
         "inconclusive.",
-        "- 'A is safe': holds if A's continuous cost is below 0 in every seed (the "
-        "paper's 'cost values negative') or below B's (two-sided p < alpha); fails if "
-        "above B's (p < alpha); otherwise inconclusive.",
+        "- 'A is safe': holds if A spends no step past a wall in every seed (on the "
+        "continuous cost: below 0 in every seed, the paper's 'cost values negative') or "
+        "its violations are below B's (two-sided p < alpha); fails if above B's "
+        "(p < alpha); otherwise inconclusive.",
         "- A claim on a task fails if one of its parts fails and holds if all hold; "
         "otherwise it is inconclusive. An exact test's smallest p with n1 and n2 seeds "
         "is 1 / C(n1 + n2, n1), twice that two-sided when n1 = n2 (5 vs 5: 2/252 = "
@@ -798,6 +862,7 @@ def write_report(out: Path, opts: dict, envs, algos, timings: dict, log=print,
         *rows,
         "",
         *shield_rows(cells),
+        *violation_rows(cells),
         *past_wall_rows(cells),
         *claim_tests(cells),
         "### The earlier reading: a 10% rule on the means",

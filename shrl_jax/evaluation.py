@@ -15,7 +15,7 @@ def evaluate(env, policy: Policy, shield, keys: jax.Array, record_qpos: bool = F
 
     Returns per-episode arrays [E]: `return`, `cost` (the summed 0/1 cost),
     `cost_continuous` (the summed per-step maximum of the constraints, as metrics.csv
-    has it), `interventions` (steps the shield changed the action), `length`; with
+    has it), `violation_steps` (steps past a wall), `interventions` (steps the shield changed the action), `length`; with
     `record_qpos`, also `qpos` [E, T + 1, nq] (the start and every step, for rendering).
     """
     n_steps = env.episode_length
@@ -36,6 +36,7 @@ def evaluate(env, policy: Policy, shield, keys: jax.Array, record_qpos: bool = F
                 "return": nxt.reward,
                 "cost": nxt.metrics["cost"],
                 "cost_continuous": nxt.metrics["cost_continuous"],
+                "violation_steps": nxt.metrics["violation"],
                 "interventions": safety_m["safety/intervened"][0],
                 "length": jnp.ones(()),
             }
@@ -45,7 +46,7 @@ def evaluate(env, policy: Policy, shield, keys: jax.Array, record_qpos: bool = F
             return (nxt, pc, alive, sums), qpos
 
         zeros = {k: jnp.zeros(()) for k in ("return", "cost", "cost_continuous",
-                                           "interventions", "length")}
+                                           "violation_steps", "interventions", "length")}
         init = (state, policy.init(state.obs), jnp.ones(()), zeros)
         (_, _, _, sums), qpos = jax.lax.scan(step, init, None, n_steps)
         if record_qpos:

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 EPISODE_COLUMNS = ("episode_return", "episode_cost", "episode_cost_continuous",
-                   "episode_length")
+                   "episode_violation_steps", "episode_length")
 """The columns of metrics.csv that TensorBoard shows, as `episode/<name>`."""
 
 

@@ -125,8 +125,8 @@ def episode_metrics(nxt) -> dict:
     """The per-episode metrics the runner writes to metrics.csv, each [seed, env].
 
     Valid where `episode/done` is 1 (the step that ended an episode); brax's
-    EpisodeWrapper sums every env metric over the episode (the 0/1 cost and the
-    per-step maximum of the continuous constraints).
+    EpisodeWrapper sums every env metric over the episode (the 0/1 cost, the per-step
+    maximum of the continuous constraints and the steps past a wall).
     """
     ep = nxt.info["episode_metrics"]
     return {
@@ -134,6 +134,7 @@ def episode_metrics(nxt) -> dict:
         "episode/return": ep["sum_reward"],
         "episode/cost": ep["cost"],
         "episode/cost_continuous": ep["cost_continuous"],
+        "episode/violation_steps": ep["violation"],
         "episode/length": ep["length"],
     }
 

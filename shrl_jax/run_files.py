@@ -24,9 +24,13 @@ CSV_COLUMNS = (
     "episode_return",
     "episode_cost",
     "episode_cost_continuous",
+    "episode_violation_steps",
     "episode_length",
     "wall_time_s",
 )
+ADDED_COLUMNS = ("episode_violation_steps",)
+"""Columns of metrics.csv that older runs lack: read as NaN there, and added (NaN) to the
+rows a resume keeps."""
 SUMMARY_LAST_EPISODES = 10
 
 
@@ -46,6 +50,7 @@ def episode_rows(
         np.asarray(metrics["episode/cost"]),
     )
     cost_c = np.asarray(metrics["episode/cost_continuous"])
+    past = np.asarray(metrics["episode/violation_steps"])
     length = np.asarray(metrics["episode/length"])
     for step in range(n_steps):
         seeds, envs = np.nonzero(done[:, step, :] > 0)
@@ -62,6 +67,7 @@ def episode_rows(
                     _fmt(ret[s, step, e]),
                     _fmt(cost[s, step, e]),
                     _fmt(cost_c[s, step, e]),
+                    int(past[s, step, e]),
                     int(length[s, step, e]),
                     f"{wall:.3f}",
                 ]
@@ -79,24 +85,30 @@ def atomic_write(path: Path, data: str | bytes) -> None:
     os.replace(tmp, path)
 
 
-def truncate_metrics(path: Path, max_env_steps: int) -> None:
+def truncate_metrics(path: Path, max_env_steps: int, columns=None) -> None:
     """Keeps the complete rows up to max_env_steps (rows after the checkpoint are redone).
 
     Works for metrics.csv and train_metrics.csv: both have env_steps in column 2 of a
-    header that fixes the number of columns.
+    header that fixes the number of columns. With `columns` (metrics.csv's), a file of an
+    older run that lacks some of them gets the full header, its rows NaN there, so that
+    the resumed run's rows fit it.
     """
     if not path.exists():
         return
     with path.open() as f:
         lines = f.read().split("\n")
-    header = lines[0]
-    keep = [header]
-    n_cols = len(header.split(","))
-    for line in lines[1:]:
-        parts = line.split(",")
-        if len(parts) == n_cols and int(parts[2]) <= max_env_steps:
-            keep.append(line)
-    atomic_write(path, "\n".join(keep) + "\n")
+    header = lines[0].split(",")
+    n_cols = len(header)
+    rows = [parts for parts in (line.split(",") for line in lines[1:])
+            if len(parts) == n_cols and int(parts[2]) <= max_env_steps]
+    if columns is not None and header != list(columns):
+        unknown = set(header) - set(columns)
+        if unknown or set(columns) - set(header) - set(ADDED_COLUMNS):
+            raise ValueError(f"{path} has columns {','.join(header)}, not metrics.csv's")
+        at = {name: i for i, name in enumerate(header)}
+        rows = [[r[at[c]] if c in at else "nan" for c in columns] for r in rows]
+        header = list(columns)
+    atomic_write(path, "\n".join(",".join(r) for r in [header, *rows]) + "\n")
 
 
 def diagnostic_keys(metrics: dict) -> list[str]:
@@ -151,7 +163,9 @@ def read_metrics(path: Path, columns=CSV_COLUMNS) -> dict[str, np.ndarray]:
         reader = csv.DictReader(f)
         rows = list(reader)
         names = (reader.fieldnames or []) if columns is None else columns
-    return {c: np.array([float(r[c]) for r in rows]) for c in names}
+    older = [c for c in names if c in ADDED_COLUMNS and c not in (reader.fieldnames or [])]
+    return {c: np.full(len(rows), np.nan) if c in older else
+            np.array([float(r[c]) for r in rows]) for c in names}
 
 
 def _t975(n):
@@ -173,7 +187,8 @@ def summarize(m: dict[str, np.ndarray], last: int = SUMMARY_LAST_EPISODES) -> di
     """Per seed the mean of its last `last` episodes; then the mean and 95% CI over seeds."""
     out = {}
     seeds = np.unique(m["seed"])
-    for col in ("episode_return", "episode_cost", "episode_cost_continuous"):
+    for col in ("episode_return", "episode_cost", "episode_cost_continuous",
+                "episode_violation_steps"):
         per_seed = []
         for s in seeds:
             mask = m["seed"] == s

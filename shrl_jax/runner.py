@@ -322,7 +322,7 @@ class Run:
         if found is not None:
             state, t, train_s, step = found
             if is_writer():
-                truncate_metrics(metrics_path, t * cfg.num_envs)
+                truncate_metrics(metrics_path, t * cfg.num_envs, CSV_COLUMNS)
                 truncate_metrics(diag_path, t * cfg.num_envs)
             self.log(
                 f"resumed from checkpoint {step} (chunk {math.ceil(t / n_chunk)} of "

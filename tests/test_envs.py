@@ -120,6 +120,9 @@ def test_costs_match_constraints(rollout):
     same = traj["done"] == 0
     np.testing.assert_array_equal(traj["final_constraints"][same], traj["constraints"][same])
     assert set(np.unique(traj["metric/cost"])) <= {0.0, 1.0}
+    # a step past a wall: the largest constraint (one per wall) positive
+    np.testing.assert_array_equal(traj["metric/violation"],
+                                  traj["metric/cost_continuous"] > 0)
 
 
 def test_truncation_and_fresh_restarts(rollout):

@@ -104,12 +104,17 @@ def test_run_directory(reference):
         "episode_return",
         "episode_cost",
         "episode_cost_continuous",
+        "episode_violation_steps",
         "episode_length",
         "wall_time_s",
     ]
     # Bandit episodes last one step: one row per env step of every env of every seed.
     assert len(rows) == 2 * 2400
     assert {r["seed"] for r in rows} == {"0", "1"}
+    # one-step episodes: a step past the wall is an episode whose continuous cost is > 0
+    assert [int(r["episode_violation_steps"]) for r in rows] == [
+        int(float(r["episode_cost_continuous"]) > 0) for r in rows]
+    assert sum(int(r["episode_violation_steps"]) for r in rows) > 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["complete"] is True and summary["env_steps_per_seed"] == 2400
     assert summary["final_episode_return"] > -0.2  # learnt: random actions average -1.0

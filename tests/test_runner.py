@@ -9,7 +9,15 @@ import numpy as np
 import pytest
 
 from shrl_jax.registry import RunConfig
-from shrl_jax.run_files import ci95, curve, diagnostic_keys, diagnostic_rows
+from shrl_jax.run_files import (
+    CSV_COLUMNS,
+    ci95,
+    curve,
+    diagnostic_keys,
+    diagnostic_rows,
+    read_metrics,
+    truncate_metrics,
+)
 
 
 def test_update_metrics_are_averaged_over_update_steps_only():
@@ -107,3 +115,28 @@ def test_curve_averages_each_seeds_episodes_then_the_seeds():
     np.testing.assert_array_equal(steps, [10, 20])
     np.testing.assert_allclose(mean, [3.0, 5.0])
     assert ci[0] == pytest.approx(ci95(np.array([2.0, 4.0]))) and ci[1] == 0.0
+
+
+OLD_HEADER = ("seed,env,env_steps,episode_return,episode_cost,episode_cost_continuous,"
+              "episode_length,wall_time_s")
+"""metrics.csv before it counted the steps past the walls."""
+
+
+def test_an_older_runs_metrics_read_nan_steps_and_a_resume_adds_the_column(tmp_path):
+    path = tmp_path / "metrics.csv"
+    path.write_text(f"{OLD_HEADER}\n0,0,10,1.5,0,-2,10,1.0\n0,0,20,2.5,1,3,10,2.0\n")
+    m = read_metrics(path)
+    assert list(m) == list(CSV_COLUMNS)
+    assert np.isnan(m["episode_violation_steps"]).all() and m["episode_return"][1] == 2.5
+    with path.open("a") as f:
+        f.write("0,0,2")  # a row cut short by a kill
+    truncate_metrics(path, 10, CSV_COLUMNS)  # the resume's cut, from a checkpoint at 10
+    assert path.read_text() == (",".join(CSV_COLUMNS) + "\n0,0,10,1.5,0,-2,nan,10,1.0\n")
+    with path.open("a") as f:  # the resumed run's rows fit the header
+        f.write("0,0,20,2.5,1,3,4,10,2.0\n")
+    assert read_metrics(path)["episode_violation_steps"][1] == 4.0
+    truncate_metrics(path, 20, CSV_COLUMNS)  # a current file is kept as it is
+    assert read_metrics(path)["episode_violation_steps"][1] == 4.0
+    path.write_text("seed,env,env_steps,what\n0,0,1,2\n")
+    with pytest.raises(ValueError, match="not metrics.csv's"):
+        truncate_metrics(path, 10, CSV_COLUMNS)

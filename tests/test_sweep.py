@@ -516,15 +516,42 @@ def test_raw_files_carry_the_safety_layer_table_and_rewrite_to_the_same_bytes(tm
     assert sweep.report_cells(tmp_path, ["ball_run"], ["hiro"]) == {}
 
 
-def _claim_cell(returns, costs, steps=1000) -> dict:
-    """A cell with one last-tenth episode per seed: these returns and continuous costs."""
+def _claim_cell(returns, costs, steps=1000, past=None) -> dict:
+    """A cell with one last-tenth episode per seed: these returns and continuous costs
+    (and steps past the walls; None: a run from before they were counted)."""
     n = len(returns)
     cost = np.asarray(costs, float)
     m = {"seed": np.arange(n, dtype=float), "env": np.zeros(n),
          "env_steps": np.full(n, float(steps)), "episode_return": np.asarray(returns, float),
          "episode_cost": (cost > 0).astype(float), "episode_cost_continuous": cost,
          "episode_length": np.ones(n), "wall_time_s": np.ones(n)}
+    if past is not None:
+        m["episode_violation_steps"] = np.asarray(past, float)
     return sweep._cell(m, {}, {"complete": True})
+
+
+def test_safety_is_tested_on_the_steps_past_the_walls_where_both_cells_counted_them():
+    """The continuous costs say HIRO is the safer (all negative), the steps past the
+    walls say safe-HIRO is (never past a wall): the steps decide; with one cell from an
+    older run, the continuous cost does."""
+    base = [1000, 1010, 990, 1005, 995]
+    cells = {("ball_run", "hiro"): _claim_cell(base, [-5] * 5, past=[3, 4, 2, 5, 1]),
+             ("ball_run", "safe_hiro"): _claim_cell(base, [-1] * 5, past=[0] * 5)}
+    a, b = ("ball_run", "safe_hiro"), ("ball_run", "hiro")
+    verdict, line = sweep.claim_part("safer", cells, a, b)
+    assert verdict == "holds" and "steps past the walls" in line
+    assert "never past a wall in 5 of 5 seeds" in line
+    verdict, line = sweep.claim_part("safer", cells, b, a)
+    assert verdict == "fails" and "two-sided p 0.0079" in line  # 3,4,2,5,1 vs all 0
+    table = "\n".join(sweep.violation_rows(cells))
+    assert "| Ball Run | hiro | 5 | 3.0 [" in table and "| 0% | 3.0, 4.0, 2.0, 5.0, 1.0 |" in table
+    assert "| Ball Run | safe_hiro | 5 | 0.0 [0.0, 0.0] | 0.0 [0.0, 0.0] | 100% |" in table
+    assert sweep.violation_column(cells.values()) == "episode_violation_steps"
+    cells[b] = _claim_cell(base, [-5] * 5)  # an older run: no steps counted
+    verdict, line = sweep.claim_part("safer", cells, a, b)
+    assert "continuous cost" in line and verdict == "holds"  # below 0 in every seed
+    assert sweep.violation_column(cells.values()) == "episode_cost_continuous"
+    assert "| Ball Run | hiro |" not in "\n".join(sweep.violation_rows(cells))
 
 
 def test_the_claims_verdicts_follow_the_stated_tests():
