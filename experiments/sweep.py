@@ -49,7 +49,8 @@ DOCS = {
     "preset": "benchmark version: original (the paper's) or bsg14",
     "seeds": "seeds per cell (vmapped in one run)",
     "seed": "first seed",
-    "algos": "comma-separated algorithms",
+    "algos": "comma-separated algorithms; safe_<x>@<layer> (layer ours or paper) runs "
+             "that named safety layer as a cell of its own",
     "envs": "comma-separated tasks",
     "out": "sweep folder (default sweeps/<preset>)",
     "workers": "cells run side by side (backend=ray: the size of a private local cluster)",
@@ -75,6 +76,28 @@ LAST_FRACTION = 0.1
 
 
 # ----------------------------------------------------------------------------- cells
+LAYER_MARK = "@"
+"""`algos=` entries `<safe_ algorithm>@<layer>` run that algorithm with `safety.layer=`
+that named layer (`shrl_jax.safety.shield.LAYERS`: ours, paper), as a cell of its own
+(`<env>__safe_hiro@paper/`): figure 3 with the paper's layer beside ours. A plain safe_
+entry runs the default layer (ours)."""
+
+
+def split_variant(name: str) -> tuple[str, str | None]:
+    """An algos= entry -> (algorithm, its named safety layer or None)."""
+    algo, mark, layer = name.partition(LAYER_MARK)
+    return algo, (layer if mark else None)
+
+
+def algo_names() -> list[str]:
+    """The valid algos= entries: every algorithm, and each safe_ one at each named layer."""
+    from shrl_jax.registry import ALGOS
+    from shrl_jax.safety.shield import LAYERS
+
+    return [*ALGOS, *(f"{a}{LAYER_MARK}{layer}" for a in ALGOS if a.startswith("safe_")
+                      for layer in LAYERS)]
+
+
 def cell_dir(out: Path, env: str, algo: str) -> Path:
     return out / f"{env}__{algo}"
 
@@ -96,8 +119,10 @@ def cell_args(env: str, algo: str, opts: dict, passthrough: list[str]) -> list[s
     """
     from shrl_jax.registry import RunConfig, run_defaults
 
+    algo, layer = split_variant(algo)
     words = [f"env={env}", f"algo={algo}", f"preset={opts['preset']}",
-             f"seeds={opts['seeds']}", f"seed={opts['seed']}"]
+             f"seeds={opts['seeds']}", f"seed={opts['seed']}",
+             *([f"safety.layer={layer}"] if layer else [])]
     given = {w.partition("=")[0] for w in passthrough}
     if "steps" not in given and opts["budget"] != 1.0:
         defaults = run_defaults(algo, env, opts['preset'])
@@ -783,16 +808,38 @@ def claim_tests(cells: dict) -> list[str]:
     for claim, (short, words) in CLAIM_WORDING.items():
         lines += [f"**{claim}. {short}.** The paper: {words}.", ""]
         for env in CLAIM_ENVS[claim]:
-            parts = [(k, (env, a), (env, b)) for k, a, b in CLAIM_PARTS[claim]]
-            if any(p[1] not in cells or p[2] not in cells for p in parts):
-                lines.append(f"- {TITLES.get(env, env)}: (cells missing)")
-                continue
-            done = [claim_part(*p[:1], cells, *p[1:]) for p in parts]
-            lines.append(f"- {TITLES.get(env, env)}: "
-                         f"**{combine([v for v, _ in done])}**")
-            lines += [f"  - {line}" for _, line in done]
+            for layer, parts in claim_layers(cells, env, CLAIM_PARTS[claim]):
+                name = TITLES.get(env, env) + (f", {layer} layer" if layer else "")
+                if any(p[1] not in cells or p[2] not in cells for p in parts):
+                    lines.append(f"- {name}: (cells missing)")
+                    continue
+                done = [claim_part(*p[:1], cells, *p[1:]) for p in parts]
+                lines.append(f"- {name}: **{combine([v for v, _ in done])}**")
+                lines += [f"  - {line}" for _, line in done]
         lines.append("")
     return lines
+
+
+def claim_layers(cells: dict, env: str, claim_parts: list) -> list[tuple]:
+    """A claim's parts on one task, once per safety layer among its cells: [(layer or
+    None, [(kind, cell a, cell b)])]. A sweep with `safe_hiro@paper` and `safe_hiro@ours`
+    (or plain `safe_hiro`) cells tests the claim for each layer; without layer entries
+    there is one test, of the plain cells (as before layers could be named)."""
+    safe = {a for _, x, y in claim_parts for a in (x, y) if a.startswith("safe_")}
+    named = {split_variant(algo)[1] for e, algo in cells
+             if e == env and split_variant(algo)[0] in safe}
+    if named <= {None}:
+        return [(None, [(k, (env, a), (env, b)) for k, a, b in claim_parts])]
+    layers = sorted({"ours" if layer is None else layer for layer in named})  # plain: ours
+
+    def at(algo: str, layer: str) -> str:
+        if not algo.startswith("safe_"):
+            return algo
+        named = f"{algo}{LAYER_MARK}{layer}"
+        return algo if layer == "ours" and (env, named) not in cells else named
+
+    return [(layer, [(k, (env, at(a, layer)), (env, at(b, layer))) for k, a, b in claim_parts])
+            for layer in layers]
 
 
 def _ci_text(stat: dict, key: str, digits: int, sign: str = "") -> str:
@@ -892,13 +939,17 @@ def parse(argv: list[str]) -> tuple[dict, list[str]]:
     rest = [a for a in argv if a not in own]
     opts = parse_overrides(own, DEFAULTS, DOCS)
     from envs_mjx import PRESET_NAMES
-    from shrl_jax.registry import ALGOS, env_names
+    from shrl_jax.registry import env_names
 
     if opts["preset"] not in PRESET_NAMES:
         raise SystemExit(f"error: unknown preset {opts['preset']!r}; valid: "
                          f"{', '.join(PRESET_NAMES)}")
-    for key, valid in (("algos", ALGOS), ("envs", env_names())):
+    for key, valid in (("algos", algo_names()), ("envs", env_names())):
         check_names(key, opts[key], valid)
+    if LAYER_MARK in opts["algos"] and any(w.startswith("safety.layer=") for w in rest):
+        raise SystemExit("error: safety.layer= and algos= entries with a layer "
+                         f"({LAYER_MARK}ours, {LAYER_MARK}paper) both choose the layer; "
+                         "give one of them")
     for key in ("seeds", "workers", "cell_timeout", "cell_cores"):
         if opts[key] < 1:
             raise SystemExit(f"error: {key} must be at least 1, got {opts[key]}")
@@ -956,6 +1007,8 @@ def main(argv: list[str]) -> int:
         python -m experiments.sweep                                   # original preset, 5 seeds
         python -m experiments.sweep preset=bsg14 out=sweeps/bsg14
         python -m experiments.sweep seeds=8 algos=hiro,safe_hiro envs=ball_run
+        python -m experiments.sweep algos=hiro,safe_hiro@paper,safe_hiro@ours envs=ball_run \
+            seed=1000 seeds=10 steps=750000        # the paper's layer beside ours
         python -m experiments.sweep report=true out=sweeps/original   # figure + RESULTS.md only
         python -m experiments.sweep help
         python -m experiments.sweep backend=ray                 # a private cluster on 127.0.0.1

@@ -604,3 +604,30 @@ def test_passed_through_options_reach_only_their_algorithms_cells():
         sweep.parse(["algos=cpo,safe_trpo", "hiro.c=5"])
     with pytest.raises(SystemExit, match="cpo.max_kl must be positive"):
         sweep.parse(["algos=cpo,trpo", "cpo.max_kl=0"])
+
+
+def test_a_layer_is_a_cell_of_its_own_and_each_layer_gets_its_claims(tmp_path):
+    """algos= entries safe_<x>@<layer> run with safety.layer=<layer> in a cell of their
+    own; the claims are tested once per layer (a plain safe_ cell is ours)."""
+    opts = {**sweep.DEFAULTS, "seeds": 2}
+    words = sweep.cell_args("ball_run", "safe_hiro@paper", opts, ["steps=100"])
+    assert words[:2] == ["env=ball_run", "algo=safe_hiro"] and "safety.layer=paper" in words
+    assert sweep.cell_dir(tmp_path, "ball_run", "safe_hiro@paper").name == (
+        "ball_run__safe_hiro@paper")
+    assert "safety.layer" not in " ".join(sweep.cell_args("ball_run", "safe_hiro", opts, []))
+    for bad, word in ((["algos=hiro@paper"], "hiro@paper"), (["algos=safe_hiro@mine"],
+                                                           "safe_hiro@mine")):
+        with pytest.raises(SystemExit, match=f"unknown algo '{word}' in algos=; valid: "):
+            sweep.parse(bad)
+    with pytest.raises(SystemExit, match="both choose the layer"):
+        sweep.parse(["algos=hiro,safe_hiro@paper", "safety.layer=ours"])
+    base = [1000, 1010, 990, 1005, 995]
+    cells = {("ball_run", "hiro"): _claim_cell(base, [5] * 5),
+             ("ball_run", "safe_hiro"): _claim_cell(base, [-1] * 5),
+             ("ball_run", "safe_hiro@paper"): _claim_cell([r / 2 for r in base], [-1] * 5)}
+    text = "\n".join(sweep.claim_tests(cells))
+    assert "- Ball Run, ours layer: **holds**" in text
+    assert "- Ball Run, paper layer: **fails**" in text  # half HIRO's return
+    assert "safe_hiro@paper vs hiro" in text
+    del cells[("ball_run", "safe_hiro@paper")]  # no layer named: one test, as before
+    assert "- Ball Run: **holds**" in "\n".join(sweep.claim_tests(cells))
