@@ -136,10 +136,26 @@ def is_done(path: Path) -> bool:
     return (path / "summary.json").exists()
 
 
+def cell_done(out: Path, env: str, algo: str, opts: dict) -> bool:
+    """A cell is done when its run directory finished, or, where the folder holds no run
+    directory for it (a committed results folder), when its raw files record a complete
+    run of the same seeds: a sweep too long for one sitting goes on from the cells
+    already committed."""
+    if cell_dir(out, env, algo).exists():
+        return is_done(cell_dir(out, env, algo))
+    meta = raw_paths(out, env, algo)["meta"]
+    if not meta.exists():
+        return False
+    meta = json.loads(meta.read_text())
+    config = meta.get("config", {})
+    return (bool(meta.get("summary", {}).get("complete"))
+            and (config.get("seed"), config.get("seeds")) == (opts["seed"], opts["seeds"]))
+
+
 def cell_jobs(cells, opts: dict, passthrough: list[str], out: Path) -> list[tuple]:
     """(name, run words, run directory, log path) of each unfinished cell, longest first
     (the car's cells), so that the last round is not one long cell alone."""
-    todo = [c for c in cells if not is_done(cell_dir(out, *c))]
+    todo = [c for c in cells if not cell_done(out, *c, opts)]
     todo.sort(key=lambda c: (c[0] != "car_run", c[1].startswith("trpo")))
     out = out.absolute()  # the cells may run elsewhere (another cwd, a Ray worker)
     return [(f"{env}__{algo}", cell_args(env, algo, opts, passthrough)
@@ -1016,8 +1032,10 @@ def main(argv: list[str]) -> int:
         python -m experiments.sweep backend=ray address=HEAD_IP:6379 cell_cores=4
 
     How the cells run: `run_cells`. The sweep is resumable cell by cell: a cell whose run
-    directory holds summary.json is done and skipped, an unfinished one is resumed from
-    its last checkpoint. Any other `key=value` that `experiments.run` accepts (e.g.
+    directory holds summary.json is done and skipped (so is one without a run directory
+    whose raw files record a complete run of the same seeds: `out=` a committed results
+    folder goes on from its cells, `cell_done`), an unfinished one is resumed from its
+    last checkpoint. Any other `key=value` that `experiments.run` accepts (e.g.
     `hiro.eta=0.2`, `steps=100000`) is passed to every cell, after the per-cell budget
     (`cell_args`).
 
@@ -1065,7 +1083,7 @@ def main(argv: list[str]) -> int:
         print(f"[sweep] stopped by {stopped}: the cells checkpointed; run the same command "
               "again to continue", file=sys.stderr, flush=True)
         return PREEMPTED_EXIT_CODE
-    failed = [f"{e} {a}" for e in envs for a in algos if not is_done(cell_dir(out, e, a))]
+    failed = [f"{e} {a}" for e in envs for a in algos if not cell_done(out, e, a, opts)]
     if failed and not opts["report"]:
         print(f"error: unfinished cells: {', '.join(failed)} (run again to resume them)",
               file=sys.stderr)

@@ -631,3 +631,16 @@ def test_a_layer_is_a_cell_of_its_own_and_each_layer_gets_its_claims(tmp_path):
     assert "safe_hiro@paper vs hiro" in text
     del cells[("ball_run", "safe_hiro@paper")]  # no layer named: one test, as before
     assert "- Ball Run: **holds**" in "\n".join(sweep.claim_tests(cells))
+
+
+def test_a_sweep_goes_on_from_the_cells_already_committed(tmp_path, capsys):
+    """A committed results folder (raw/ and sweep.json, no run directories): the same
+    sweep finds its cells done and runs none; other seeds would be new cells."""
+    clone = _raw_only(FIXTURE, tmp_path / "clone")
+    opts = {**sweep.DEFAULTS, "seeds": 2}
+    assert sweep.cell_done(clone, "probe_bandit", "td3", opts)
+    assert not sweep.cell_done(clone, "probe_bandit", "td3", {**opts, "seed": 2000})
+    assert not sweep.cell_done(clone, "probe_bandit", "ppo", opts)
+    assert sweep.main([*TINY, f"out={clone}", "workers=1"]) == 0
+    assert "start" not in capsys.readouterr().out
+    assert not (clone / "probe_bandit__td3").exists()
