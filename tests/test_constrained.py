@@ -42,6 +42,28 @@ def test_multiplier_rises_over_the_limit_and_stays_non_negative():
     assert float(lam) == 0.0  # under the limit it falls back to 0, never below
 
 
+def test_pid_multiplier_by_hand():
+    """d = 10, K_P = 0.5, K_I = 0.1, K_D = 1. J_c 14: e 4, I 4, no derivative on the first
+    update: 2 + 0.4 = 2.4. J_c 16: e 6, I 10, rise 2: 3 + 1 + 2 = 6. J_c 4: e -6, I 4,
+    no rise: -3 + 0.4 < 0 -> 0. J_c 2: e -8, I 0 (kept >= 0): 0."""
+    cfg = constraint.LagrangeConfig(cost_limit=10.0, multiplier="pid", pid_kp=0.5,
+                                    pid_ki=0.1, pid_kd=1.0)
+    mult = constraint.Multiplier(cfg)
+    lam, state = mult.init()
+    got = []
+    for j_c in (14.0, 16.0, 4.0, 2.0):
+        lam, state = jax.jit(mult.step)(lam, state, jnp.asarray(j_c))
+        got.append((float(lam), float(state.integral)))
+    np.testing.assert_allclose(got, [(2.4, 4), (6, 10), (0, 4), (0, 0)], rtol=1e-6, atol=1e-7)
+    # the default stays the Adam ascent of multiplier_step
+    grad = constraint.Multiplier(constraint.LagrangeConfig(cost_limit=10.0, lagrange_lr=0.1))
+    lam, state = grad.init()
+    lam, _ = grad.step(lam, state, jnp.asarray(15.0))
+    assert float(lam) == pytest.approx(0.1, rel=1e-3)
+    with pytest.raises(ValueError, match="unknown trpo_lag.multiplier 'p'; valid: gradient, pid"):
+        constraint.validate_lagrange(constraint.LagrangeConfig(multiplier="p"), "trpo_lag")
+
+
 def test_penalised_advantage_and_episode_cost_by_hand():
     adv = constraint.penalised_advantage(jnp.array([1.0]), jnp.array([2.0]), jnp.asarray(3.0))
     np.testing.assert_allclose(np.asarray(adv), [(1.0 - 6.0) / 4.0])
@@ -177,6 +199,27 @@ def test_constrained_algorithms_keep_the_cost_near_the_limit(constrained_run, pp
         np.testing.assert_array_equal(recovery, m["train/cpo_case"][upd] == cpo.RECOVERY)
     else:  # the multiplier rose while the cost was over the limit
         assert np.all(m["train/lagrange"][upd].reshape(2, -1).max(axis=1) > 0.1)
+
+
+def test_the_pid_multiplier_tracks_the_limit_closer_than_the_gradient_one(constrained_run):
+    """The gradient multiplier (lr 1 here) overshoots: lambda climbs to ~10 while the
+    cost falls, and the policy ends far under the limit (cost ~0.005 against 0.2). The
+    PID multiplier (gains 2, 1, 2 for this probe's cost scale) stays nearer the limit:
+    mean |J_c - d| over the second half 0.09 against 0.20, measured on seeds 0-1."""
+    algo, (_, _, grad) = constrained_run
+    if algo != "trpo_lag":
+        pytest.skip("compared with TRPO-Lagrangian's gradient multiplier")
+    _, _, pid = _run(_config(algo, multiplier="pid", pid_kp=2.0, pid_ki=1.0, pid_kd=2.0))
+
+    def deviation(m):
+        est = m["train/episode_cost"][m["train/updates"] > 0].reshape(2, -1)
+        return np.abs(est[:, est.shape[1] // 2:] - LIMIT).mean(axis=1), est
+
+    (dev_pid, est_pid), (dev_grad, _) = deviation(pid), deviation(grad)
+    assert np.all(dev_pid < 0.75 * dev_grad), (dev_pid, dev_grad)
+    assert np.all(est_pid[:, est_pid.shape[1] // 2:].mean(axis=1) < LIMIT + 0.1), est_pid
+    for k, v in pid.items():
+        assert np.all(np.isfinite(v)), k
 
 
 def test_vmapped_seeds_equal_single_seeds(constrained_run):

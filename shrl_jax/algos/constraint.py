@@ -1,6 +1,6 @@
 """The cost side every constrained on-policy method shares: the limit, the episode cost
 J_c, a cost critic and its advantages (`CostCritic`: CPO and the Lagrangian methods), and
-the Lagrange multiplier (`LagrangeConfig`, `multiplier_step`, `penalised_advantage`: the
+the Lagrange multiplier (`LagrangeConfig`, `Multiplier`, `penalised_advantage`: the
 Lagrangian methods)."""
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import optax
+from flax import struct
 
 from shrl_jax.algos.actor_critic import GaussianActorCritic, Rollout, advantages
 
@@ -74,14 +75,27 @@ class CostCritic:
         return self.ac.fit_value(params, opt, obs, ret_c, key, name="cost_value")
 
 
+MULTIPLIERS = ("gradient", "pid")
+
+
 @dataclasses.dataclass(frozen=True)
 class LagrangeConfig(CostConfig):
     """The multiplier of the Lagrangian methods."""
 
     lagrange_lr: float = 0.035
-    """Adam learning rate of the multiplier (OmniSafe's)."""
+    """Adam learning rate of the multiplier (OmniSafe's; multiplier=gradient)."""
     lagrange_init: float = 0.0
-    """The multiplier at the start of training (>= 0)."""
+    """The multiplier at the start of training (>= 0; multiplier=gradient)."""
+    multiplier: str = "gradient"
+    """How the multiplier follows the episode cost J_c (MULTIPLIERS): gradient (Adam
+    ascent on lam (J_c - d), clipped at 0) or pid (Stooke, Achiam and Abbeel 2020's PID
+    controller on J_c - d, which damps the gradient multiplier's overshoot)."""
+    pid_kp: float = 0.05
+    """multiplier=pid: gain K_P on J_c - d (FSRL's TRPO-Lagrangian default)."""
+    pid_ki: float = 0.0005
+    """multiplier=pid: gain K_I on the integral of J_c - d (kept >= 0)."""
+    pid_kd: float = 0.1
+    """multiplier=pid: gain K_D on the rise of J_c since the previous update."""
 
 
 def validate_lagrange(c: LagrangeConfig, prefix: str) -> None:
@@ -90,6 +104,12 @@ def validate_lagrange(c: LagrangeConfig, prefix: str) -> None:
         raise ValueError(f"{prefix}.lagrange_lr must be positive, got {c.lagrange_lr}")
     if c.lagrange_init < 0.0:
         raise ValueError(f"{prefix}.lagrange_init must be >= 0, got {c.lagrange_init}")
+    if c.multiplier not in MULTIPLIERS:
+        raise ValueError(f"unknown {prefix}.multiplier {c.multiplier!r}; valid: "
+                         f"{', '.join(MULTIPLIERS)}")
+    for name in ("pid_kp", "pid_ki", "pid_kd"):
+        if not getattr(c, name) >= 0.0:
+            raise ValueError(f"{prefix}.{name} must be >= 0, got {getattr(c, name)}")
 
 
 def multiplier_step(
@@ -98,6 +118,51 @@ def multiplier_step(
     """One step of ascent on lam * excess (excess = J_c - d), clipped at lam >= 0."""
     updates, opt = tx.update(-excess, opt, lam)
     return jnp.maximum(optax.apply_updates(lam, updates), 0.0), opt
+
+
+@struct.dataclass
+class PIDState:
+    """The PID multiplier's memory: the integral of J_c - d (>= 0), the previous J_c, and
+    whether there was one (the first update has no derivative term)."""
+
+    integral: jax.Array
+    previous_cost: jax.Array
+    started: jax.Array
+
+
+class Multiplier:
+    """The Lagrange multiplier lam >= 0 of max J_r s.t. J_c <= d, one update per rollout:
+    `init()` -> (lam, its state), `step(lam, state, j_c)` -> (lam, state). Every
+    Lagrangian method holds one.
+
+    gradient: one Adam step of ascent on lam (J_c - d), clipped at 0 (its state Adam's).
+    pid: Stooke, Achiam and Abbeel (2020), algorithm 2: with e = J_c - d,
+    I <- max(0, I + e), lam = max(0, K_P e + K_I I + K_D max(0, J_c - J_c,prev)) (no
+    derivative at the first update); the integral alone is the gradient method without
+    Adam, the proportional and derivative terms act before the cost has overshot for
+    long."""
+
+    def __init__(self, cfg: LagrangeConfig):
+        self.cfg = cfg
+        self.tx = optax.adam(cfg.lagrange_lr)
+
+    def init(self):
+        lam = jnp.asarray(self.cfg.lagrange_init, jnp.float32)
+        if self.cfg.multiplier == "pid":
+            zero = jnp.zeros((), jnp.float32)
+            return zero, PIDState(integral=zero, previous_cost=zero, started=zero)
+        return lam, self.tx.init(lam)
+
+    def step(self, lam: jax.Array, state, j_c: jax.Array):
+        c = self.cfg
+        excess = j_c - c.cost_limit
+        if c.multiplier == "gradient":
+            return multiplier_step(lam, state, self.tx, excess)
+        integral = jnp.maximum(state.integral + excess, 0.0)
+        rise = state.started * jnp.maximum(j_c - state.previous_cost, 0.0)
+        lam = jnp.maximum(c.pid_kp * excess + c.pid_ki * integral + c.pid_kd * rise, 0.0)
+        return lam, PIDState(integral=integral, previous_cost=jnp.asarray(j_c, jnp.float32),
+                             started=jnp.ones((), jnp.float32))
 
 
 def penalised_advantage(adv_r: jax.Array, adv_c: jax.Array, lam: jax.Array) -> jax.Array:

@@ -4,9 +4,10 @@ problem max J_r s.t. J_c <= d solved by gradient descent-ascent on its Lagrangia
 Each update of a seed:
 
 1. J_c, the expected summed 0/1 cost of an episode, is estimated from the rollout
-   (`constraint.episode_cost`), and the multiplier takes one Adam step of ascent on
-   lambda (J_c - d), clipped at 0: it grows while the policy is over the limit and
-   shrinks back to 0 below it.
+   (`constraint.episode_cost`), and the multiplier takes one step (`constraint.Multiplier`:
+   by default one Adam step of ascent on lambda (J_c - d), clipped at 0, which grows
+   while the policy is over the limit and shrinks back to 0 below it; or a PID
+   controller on J_c - d).
 2. The policy takes its base algorithm's step (TRPO's natural-gradient step, PPO's
    clipped epochs) on the penalised advantage (A_r - lambda A_c) / (1 + lambda), with
    A_r and A_c the standardised reward and cost advantages (GAE; the cost critic is
@@ -29,7 +30,7 @@ from shrl_jax.algos.constraint import (
     COST_METRICS,
     CostCritic,
     LagrangeConfig,
-    multiplier_step,
+    Multiplier,
     penalised_advantage,
     validate_lagrange,
 )
@@ -55,7 +56,8 @@ class LagrangeState:
     cost_value_opt: optax.OptState
     lagrange: jax.Array
     """[] the multiplier, >= 0."""
-    lagrange_opt: optax.OptState
+    lagrange_opt: Any
+    """The multiplier's state (`constraint.Multiplier`: Adam's, or the PID's memory)."""
 
     @property
     def policy(self) -> dict:
@@ -70,27 +72,25 @@ def lagrangian_learner(algo, cfg: LagrangeConfig, episode_length: int,
     """The learner of the Lagrangian variant of `algo` (a TRPO or PPO whose
     `update(state, batch, key)` is one update reporting `base_metrics`)."""
     critic = CostCritic(algo, episode_length)
-    lagrange_tx = optax.adam(cfg.lagrange_lr)
+    multiplier = Multiplier(cfg)
 
     def init(key: jax.Array) -> LagrangeState:
         k_base, k_cost = jax.random.split(key)
         cost_value, cost_value_opt = critic.init(k_cost)
-        lam = jnp.asarray(cfg.lagrange_init, jnp.float32)
+        lam, lam_state = multiplier.init()
         return LagrangeState(
             base=algo.init(k_base),
             cost_value=cost_value,
             cost_value_opt=cost_value_opt,
             lagrange=lam,
-            lagrange_opt=lagrange_tx.init(lam),
+            lagrange_opt=lam_state,
         )
 
     def learn(agent: LagrangeState, rollout: Rollout, key: jax.Array):
         k_base, k_cost = jax.random.split(key)
         batch, batch_m = make_batch(algo, agent.base.value, rollout)
         adv_c, ret_c, j_c = critic.targets(agent.cost_value, rollout)
-        lam, lam_opt = multiplier_step(
-            agent.lagrange, agent.lagrange_opt, lagrange_tx, j_c - cfg.cost_limit
-        )
+        lam, lam_opt = multiplier.step(agent.lagrange, agent.lagrange_opt, j_c)
         # Standardised like A_r, so lambda weighs the two on one scale (OmniSafe's
         # default): a cost that nearly every step pays still gives a direction.
         adv_c = adv_c / (jnp.std(adv_c) + 1e-8)
