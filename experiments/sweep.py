@@ -366,14 +366,15 @@ def _cell(m: dict, shield: dict, summary: dict) -> dict | None:
             "return": float(sel["episode_return"][-last:].mean()),
             "cost": float(sel["episode_cost"][-last:].mean()),
             "cost_continuous": float(sel["episode_cost_continuous"][-last:].mean()),
-            # NaN for runs from before metrics.csv counted them
-            "violation_steps": float(sel["episode_violation_steps"][-last:].mean()),
-            "never_past_fraction": float((sel["episode_violation_steps"][-last:] == 0).mean()),
             "negative_cost_fraction": float(
                 (sel["episode_cost_continuous"][-last:] < 0).mean()
             ),
             "past_wall_by_tenth": past_wall_by_tenth(sel["episode_cost_continuous"]),
         }
+        past = sel["episode_violation_steps"][-last:]
+        if not np.isnan(past).all():  # runs from before metrics.csv counted them: none
+            per_seed[int(s)].update(violation_steps=float(past.mean()),
+                                    never_past_fraction=float((past == 0).mean()))
     for s, figures in shield.items():
         if s in per_seed:
             per_seed[s].update(figures)

@@ -72,7 +72,7 @@ def test_registration_presets_and_spaces():
     (lambda: gym.make_vec(ENV_ID, num_envs=0), "num_envs must be an integer >= 1"),
     (lambda: egym.SafetyGymEnv(render_mode="human"), "valid: None"),
     (lambda: egym.SafetyGymnasiumWrapper(egym.SafetyGymEnv(), cost="c"),
-     "valid: cost, cost_continuous"),
+     "valid: cost, cost_continuous, violation"),
 ])
 def test_bad_arguments_are_one_line_value_errors(make, valid):
     with pytest.raises(ValueError, match=valid) as err:

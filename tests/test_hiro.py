@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 from brax.envs.base import State
 
+from envs_mjx.env import step_metrics
 from shrl_jax import replay
 from shrl_jax.algos import hiro_goals
 from shrl_jax.algos.hiro import HIROConfig
@@ -380,12 +381,7 @@ class EchoProbe(TwoActionProbe):
         k_obs, k_next = jax.random.split(key)
         obs = jnp.concatenate([jax.random.uniform(k_obs, (3,), minval=-1), action])
         constraints = jnp.stack([action[0], -action[0]])
-        metrics = {
-            "cost": jnp.zeros(()),
-            "cost_continuous": jnp.max(constraints),
-            "invalid_action": jnp.zeros(()),
-            "physics_diverged": jnp.zeros(()),
-        }
+        metrics = step_metrics(jnp.zeros(()), jnp.max(constraints))
         info = {"probe_key": k_next, "constraints": constraints}
         return State(None, obs, reward, jnp.zeros(()), metrics, info)
 

@@ -512,7 +512,8 @@ def test_raw_files_carry_the_safety_layer_table_and_rewrite_to_the_same_bytes(tm
     cell, back = cells[("ball_run", "safe_hiro")], again[("ball_run", "safe_hiro")]
     assert back["per_seed"] == cell["per_seed"] and back["complete"]
     assert back["summary"] == {"train_s": 60.0, "compile_s": 6.0}
-    assert all(np.array_equal(back["metrics"][k], cell["metrics"][k]) for k in cell["metrics"])
+    assert all(np.array_equal(back["metrics"][k], cell["metrics"][k], equal_nan=True)
+               for k in cell["metrics"])  # NaN: steps past the walls, not counted here
     assert sweep.report_cells(tmp_path, ["ball_run"], ["hiro"]) == {}
 
 
