@@ -15,8 +15,10 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-RUNS = {"base": "bootstrapped at the time limit (default)",
-        "notrunc": "hiro.high_bootstraps_truncation=false"}
+RUNS = {"base": "HIRO, bootstrapped at the time limit (default)",
+        "notrunc": "HIRO, hiro.high_bootstraps_truncation=false",
+        "notrunc750": "HIRO, hiro.high_bootstraps_truncation=false, the paper's span",
+        "safe_notrunc750": "safe-HIRO, hiro.high_bootstraps_truncation=false, the paper's span"}
 FIFTHS = 5
 
 
@@ -54,4 +56,5 @@ def table(run: str) -> list[str]:
 
 if __name__ == "__main__":
     for run in RUNS:
-        print("\n".join(table(run)) + "\n")
+        if (HERE / "raw" / f"{run}.train_metrics.csv.gz").exists():
+            print("\n".join(table(run)) + "\n")
