@@ -353,7 +353,6 @@ def _cell(m: dict, shield: dict, summary: dict) -> dict | None:
     """A cell from its metrics columns, its safety-layer figures per seed and its summary."""
     if len(m["seed"]) == 0:  # started, no episode finished yet
         return None
-    m = {"episode_violation_steps": np.full(len(m["seed"]), np.nan), **m}  # older runs
     seeds = np.unique(m["seed"]).astype(int)
     per_seed = {}
     for s in seeds:
@@ -852,8 +851,8 @@ def claim_layers(cells: dict, env: str, claim_parts: list) -> list[tuple]:
     def at(algo: str, layer: str) -> str:
         if not algo.startswith("safe_"):
             return algo
-        named = f"{algo}{LAYER_MARK}{layer}"
-        return algo if layer == "ours" and (env, named) not in cells else named
+        variant = f"{algo}{LAYER_MARK}{layer}"
+        return algo if layer == "ours" and (env, variant) not in cells else variant
 
     return [(layer, [(k, (env, at(a, layer)), (env, at(b, layer))) for k, a, b in claim_parts])
             for layer in layers]

@@ -15,7 +15,8 @@ def evaluate(env, policy: Policy, shield, keys: jax.Array, record_qpos: bool = F
 
     Returns per-episode arrays [E]: `return`, `cost` (the summed 0/1 cost),
     `cost_continuous` (the summed per-step maximum of the constraints, as metrics.csv
-    has it), `violation_steps` (steps past a wall), `interventions` (steps the shield changed the action), `length`; with
+    has it), `violation_steps` (steps past a wall), `interventions` (steps the shield
+    changed the action), `length`; with
     `record_qpos`, also `qpos` [E, T + 1, nq] (the start and every step, for rendering).
     """
     n_steps = env.episode_length

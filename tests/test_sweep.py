@@ -526,8 +526,8 @@ def _claim_cell(returns, costs, steps=1000, past=None) -> dict:
          "env_steps": np.full(n, float(steps)), "episode_return": np.asarray(returns, float),
          "episode_cost": (cost > 0).astype(float), "episode_cost_continuous": cost,
          "episode_length": np.ones(n), "wall_time_s": np.ones(n)}
-    if past is not None:
-        m["episode_violation_steps"] = np.asarray(past, float)
+    # NaN where not counted, as read_metrics reads an older run's file
+    m["episode_violation_steps"] = np.full(n, np.nan) if past is None else np.asarray(past, float)
     return sweep._cell(m, {}, {"complete": True})
 
 
